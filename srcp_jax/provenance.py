@@ -1,0 +1,89 @@
+"""Provenance recorded in every results JSON: git commit, package versions, device, seeds, config hash."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import subprocess
+from importlib import metadata
+
+
+def git_commit(root: str | None = None) -> str:
+    root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (sha or "unknown") + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for p in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "numpy", "chex", "orbax-checkpoint"):
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = None
+    return out
+
+
+def device_string() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    desc = f"cpu: {cpu} x{os.cpu_count()}"
+    try:
+        import jax
+
+        devs = jax.devices()
+        if devs and devs[0].platform != "cpu":
+            desc = f"{devs[0].platform}: {devs[0].device_kind} x{len(devs)}; " + desc
+    except Exception:  # jax missing or no backend: the CPU string is still right
+        pass
+    return desc
+
+
+def config_hash(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def provenance(config: dict, seeds) -> dict:
+    return {
+        "git_commit": git_commit(),
+        "packages": package_versions(),
+        "device": device_string(),
+        "seeds": seeds,
+        "config_hash": config_hash(config),
+        "config": config,
+    }
+
+
+def write_json(path: str, payload: dict) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(payload, fh, indent=2, default=_default)
+    os.replace(tmp, path)  # atomic: an interrupted write never clobbers an earlier result
+
+
+def _default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
