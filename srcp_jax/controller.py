@@ -104,8 +104,8 @@ def segment_reference(cfg: ControllerConfig, prev_seg, seg, latency_steps: int =
     `latency_steps` steps. Returns (q_i, qd_i, qdd_i), each (substeps, 7)."""
     n = cfg.substeps
     tau = xp.arange(n) * cfg.inner_dt
-    cur = hermite(*seg, cfg.ref_dt, tau - latency_steps * cfg.inner_dt + 0.0 * tau, xp=xp)
-    if latency_steps == 0:
+    cur = hermite(*seg, cfg.ref_dt, tau - latency_steps * cfg.inner_dt, xp=xp)
+    if isinstance(latency_steps, (int, np.integer)) and latency_steps == 0:
         return cur
     old = hermite(*prev_seg, cfg.ref_dt, tau + (n - latency_steps) * cfg.inner_dt, xp=xp)
     use_old = (xp.arange(n) < latency_steps)[:, None]

@@ -181,7 +181,7 @@ def _build(p: ArmParams, *, flexible: bool, construction: str, contacts: bool, n
     flags += ['limit="disable"', 'frictionloss="disable"']
     add(f'<mujoco model="{name}">')
     add('  <compiler angle="radian" autolimits="true"/>')
-    add(f'  <option timestep="{p.timestep:.10g}" integrator="implicitfast" gravity="0 0 -9.81">')
+    add(f'  <option timestep="{p.timestep:.10g}" integrator="Euler" gravity="0 0 -9.81">')
     add(f'    <flag {" ".join(flags)}/>')
     add("  </option>")
     add('  <default><geom contype="0" conaffinity="0" group="3" rgba="0.6 0.1 0.1 0.4"/></default>')

@@ -1,0 +1,67 @@
+"""Actor and twin-critic MLPs (flax linen), paper Sec. "Setup".
+
+Actor: obs (112) -> 80 -> 80 -> 2 * action_size (28), tanh hidden layers, linear output; the policy
+head (`distributions.beta_from_actor_output`) turns the 28 outputs into (alpha, beta): outputs
+[:14] -> alpha, [14:] -> beta. Critic: two independent Q-networks (obs, 2u - 1) (112 + 14) -> 80 ->
+80 -> 1, held as one vmapped module whose parameters carry a leading axis of size `num_critics`.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+
+class MLP(nn.Module):
+    hidden_sizes: Sequence[int]
+    out_size: int
+
+    @nn.compact
+    def __call__(self, x):
+        for size in self.hidden_sizes:
+            x = nn.tanh(nn.Dense(size)(x))
+        return nn.Dense(self.out_size)(x)
+
+
+class Actor(nn.Module):
+    """Raw actor outputs, shape (..., 2 * action_size); see the module docstring for the split."""
+
+    hidden_sizes: Sequence[int]
+    action_size: int
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden_sizes, 2 * self.action_size)(obs)
+
+
+class TwinCritic(nn.Module):
+    """Q-values of shape (num_critics, ...) for actions u in [0, 1]; the input is (obs, 2u - 1)."""
+
+    hidden_sizes: Sequence[int]
+    num_critics: int = 2
+
+    @nn.compact
+    def __call__(self, obs, action_u):
+        x = jnp.concatenate([obs, 2.0 * action_u - 1.0], axis=-1)
+        ensemble = nn.vmap(
+            MLP,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return ensemble(self.hidden_sizes, 1)(x)[..., 0]
+
+
+def init_actor(rng: jax.Array, module: Actor, obs_size: int):
+    return module.init(rng, jnp.zeros((1, obs_size), jnp.float32))["params"]
+
+
+def init_critic(rng: jax.Array, module: TwinCritic, obs_size: int, action_size: int):
+    return module.init(
+        rng, jnp.zeros((1, obs_size), jnp.float32), jnp.zeros((1, action_size), jnp.float32)
+    )["params"]

@@ -1,0 +1,381 @@
+"""Soft Actor-Critic with a Beta policy (Haarnoja et al. 2018, automatic temperature), as used by
+Pavlichenko & Behnke 2022 (Secs. "Model" and "Setup").
+
+Design
+------
+* The agent is one pytree (`SACAgent`): actor, critic and target-critic params, the three optimiser
+  states, log_alpha, the rng key and the update counter. The config is a static (non-pytree) field,
+  so `update(agent, batch)` is a pure function that `jit`, `lax.scan` and `vmap` (over seeds) accept.
+* Losses are separate pure functions over explicit params: `critic_loss`, `actor_loss`,
+  `temperature_loss`, and `td_target` (the bootstrap target, on its own for hand tests).
+* One update = critic step (next actions from the current actor, min of the twin target critics)
+  -> actor step (against the freshly updated critics) -> temperature step (on the actor step's
+  log-probs) -> target update. `step` counts updates; after the update that makes `step` a multiple
+  of `target_update_period` (1000) the target becomes tau * critic + (1 - tau) * target (tau = 1: a
+  hard copy, the paper's setting).
+
+Bootstrapping: y = reward_scale * r + discount * (1 - terminal) * (min_i Q'_i(s', u') - alpha log pi(u'|s')),
+u' ~ pi(.|s'). Only `terminal` (safety abort) stops the bootstrap; `truncated` (the reference
+trajectory ended) bootstraps from `next_obs` as any other step, because the time limit is not
+part of the state. `truncated` is carried in the batch for bookkeeping and never enters the loss.
+
+Learning rate: a triangular cycle between lr_min = 1e-4 and lr_max = 4e-4 with period
+`lr_period_updates`, where one period is one full cycle lr_min -> lr_max -> lr_min (lr_min at update
+0, lr_max at period/2, lr_min again at period). The same schedule drives the actor, critic and
+temperature Adam optimisers (each counts its own steps, and all three step on every update).
+
+Target entropy (our choice; the paper does not state it): target_entropy = action_size *
+H(Beta(c, c)) with c = `target_entropy_concentration` = 5, i.e. 14 * (-0.4806) = -6.73 nats. Why:
+a Beta policy's entropy per dimension is at most 0 (the uniform Beta(1, 1)), and the actor's head
+bounds alpha, beta <= 10, so the most concentrated symmetric policy it can express is Beta(10, 10) at
+-0.80 nats per dimension. The usual Gaussian-SAC heuristic -1 nat per dimension on [-1, 1]
+(-1.69 on [0, 1]) is unreachable by any interior Beta of this head and would push the policy to
+the bounds (alpha or beta -> 0). H(Beta(5, 5)) asks for an exploration spread of std ~0.15 of the
+[0, 1] range, needs alpha + beta ~ 10 (half the head's ceiling), and equals the entropy of the
+initial policy (sigmoid(0) * 10 = 5), so the temperature starts neutral. log_alpha starts at
+log(0.1); the paper reports alpha converging to 0.05 +- 0.01. The tanh-Gaussian ablation uses the
+same target (its log-prob is taken in the same [0, 1] action space).
+
+Default `lr_period_updates` = 12_000: the paper's period is 100 episodes; a run of 1000 trajectories
+takes ~100 min of execution at 20 Hz, i.e. ~120 steps per trajectory, and with a replay ratio of
+1 that is ~120 updates per episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from srcp_jax.agents import distributions
+from srcp_jax.agents.networks import Actor, TwinCritic, init_actor, init_critic
+from srcp_jax.agents.replay import ReplayBuffer, Transition, replay_sample
+
+POLICIES = ("beta", "tanh_gaussian")
+BETA_SAMPLERS = ("implicit", "jax")
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    # Networks (paper: 112 -> 80 -> 80 -> 28 actor, (112 + 14) -> 80 -> 80 -> 1 twin critics).
+    obs_size: int = 112
+    action_size: int = 14
+    actor_hidden_sizes: tuple[int, ...] = (80, 80)
+    critic_hidden_sizes: tuple[int, ...] = (80, 80)
+    num_critics: int = 2
+    # Policy.
+    policy: str = "beta"  # "beta" | "tanh_gaussian" (ablation / benchmark)
+    beta_sampler: str = "implicit"  # "implicit" (fast) | "jax" (jax.random.beta pathwise; slow)
+    beta_num_proposals: int = distributions.DEFAULT_NUM_PROPOSALS
+    beta_param_min: float = 1e-5  # sigmoid output clipped to [beta_param_min, 1] ...
+    beta_param_scale: float = 10.0  # ... then scaled: alpha, beta in [1e-4, 10]
+    sample_eps: float = distributions.SAMPLE_EPS  # actions clipped to [eps, 1 - eps]
+    tanh_gaussian_min_std: float = 1e-3
+    # SAC.
+    discount: float = 0.85
+    reward_scale: float = 10.0
+    batch_size: int = 128
+    target_update_period: int = 1000
+    tau: float = 1.0
+    init_temperature: float = 0.1
+    target_entropy: float | None = None  # None: action_size * H(Beta(c, c)), c below
+    target_entropy_concentration: float = 5.0
+    # Optimisation (Adam, triangular cyclic learning rate shared by all three optimisers).
+    lr_min: float = 1e-4
+    lr_max: float = 4e-4
+    lr_period_updates: int = 12_000
+    adam_b1: float = 0.9
+    adam_b2: float = 0.999
+    adam_eps: float = 1e-8
+    # Data flow (used by the training loops, not by `update`).
+    replay_capacity: int = 100_000
+    learning_starts: int = 1000
+    utd: int = 1  # updates per environment step (the paper's replay ratio of 1)
+
+    def __post_init__(self):
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.beta_sampler not in BETA_SAMPLERS:
+            raise ValueError(f"beta_sampler must be one of {BETA_SAMPLERS}, got {self.beta_sampler!r}")
+        if self.lr_period_updates <= 0 or self.target_update_period <= 0:
+            raise ValueError("lr_period_updates and target_update_period must be positive")
+        for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
+            object.__setattr__(self, name, tuple(int(s) for s in getattr(self, name)))
+
+    def resolved_target_entropy(self) -> float:
+        if self.target_entropy is not None:
+            return float(self.target_entropy)
+        from scipy import special  # a dependency of jax itself
+
+        c = float(self.target_entropy_concentration)
+        per_dim = special.betaln(c, c) - 2.0 * (c - 1.0) * special.digamma(c) + (2.0 * c - 2.0) * special.digamma(2.0 * c)
+        return float(self.action_size * per_dim)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
+            d[name] = list(d[name])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SACConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown SACConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+class SACAgent(struct.PyTreeNode):
+    actor_params: Any
+    critic_params: Any
+    target_critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    temp_opt_state: Any
+    log_alpha: jax.Array  # float32 ()
+    rng: jax.Array  # raw uint32 key, shape (2,)
+    step: jax.Array  # int32 (), number of updates done
+    cfg: SACConfig = struct.field(pytree_node=False)
+
+    @property
+    def alpha(self):
+        return jnp.exp(self.log_alpha)
+
+
+# ------------------------------------------------------------------------------------------------
+# Building blocks
+# ------------------------------------------------------------------------------------------------
+
+
+def triangular_lr(cfg: SACConfig):
+    """optax schedule: lr_min at 0, lr_max at period/2, lr_min at period (one full cycle)."""
+    period = float(cfg.lr_period_updates)
+
+    def schedule(count):
+        frac = jnp.mod(jnp.asarray(count, jnp.float32), period) / period
+        return cfg.lr_min + (cfg.lr_max - cfg.lr_min) * (1.0 - jnp.abs(2.0 * frac - 1.0))
+
+    return schedule
+
+
+def make_optimizer(cfg: SACConfig) -> optax.GradientTransformation:
+    return optax.adam(triangular_lr(cfg), b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps)
+
+
+def _actor(cfg):
+    return Actor(cfg.actor_hidden_sizes, cfg.action_size)
+
+
+def _critic(cfg):
+    return TwinCritic(cfg.critic_hidden_sizes, cfg.num_critics)
+
+
+def policy_distribution(cfg: SACConfig, raw):
+    """Distribution object for raw actor outputs `raw` (..., 2 * action_size)."""
+    if cfg.policy == "beta":
+        return distributions.beta_from_actor_output(
+            raw,
+            param_min=cfg.beta_param_min,
+            param_scale=cfg.beta_param_scale,
+            eps=cfg.sample_eps,
+            sampler=cfg.beta_sampler,
+            num_proposals=cfg.beta_num_proposals,
+        )
+    return distributions.tanh_gaussian_from_actor_output(
+        raw, min_std=cfg.tanh_gaussian_min_std, eps=cfg.sample_eps
+    )
+
+
+def apply_policy(cfg: SACConfig, actor_params, obs):
+    return policy_distribution(cfg, _actor(cfg).apply({"params": actor_params}, obs))
+
+
+def apply_critic(cfg: SACConfig, critic_params, obs, action_u):
+    """Q-values, shape (num_critics, batch)."""
+    return _critic(cfg).apply({"params": critic_params}, obs, action_u)
+
+
+def _raw_key(rng):
+    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(rng)
+    return rng
+
+
+def create_agent(rng: jax.Array, cfg: SACConfig = SACConfig()) -> SACAgent:
+    rng = _raw_key(rng)
+    rng, k_actor, k_critic = jax.random.split(rng, 3)
+    actor_params = init_actor(k_actor, _actor(cfg), cfg.obs_size)
+    critic_params = init_critic(k_critic, _critic(cfg), cfg.obs_size, cfg.action_size)
+    opt = make_optimizer(cfg)
+    log_alpha = jnp.asarray(np.log(cfg.init_temperature), jnp.float32)
+    return SACAgent(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=jax.tree.map(jnp.copy, critic_params),
+        actor_opt_state=opt.init(actor_params),
+        critic_opt_state=opt.init(critic_params),
+        temp_opt_state=opt.init(log_alpha),
+        log_alpha=log_alpha,
+        rng=rng,
+        step=jnp.zeros((), jnp.int32),
+        cfg=cfg,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Losses
+# ------------------------------------------------------------------------------------------------
+
+
+def td_target(reward, terminal, next_q, next_log_prob, alpha, discount, reward_scale):
+    """reward_scale * r + discount * (1 - terminal) * (next_q - alpha * next_log_prob)."""
+    return reward_scale * reward + discount * (1.0 - terminal) * (next_q - alpha * next_log_prob)
+
+
+def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch: Transition, key, cfg: SACConfig):
+    """0.5 * sum_i mean_b (Q_i(s, u) - y)^2 with y from `td_target` (no gradient through y)."""
+    b = batch.reward.shape[0]
+    chex.assert_shape(batch.obs, (b, cfg.obs_size))
+    chex.assert_shape(batch.next_obs, (b, cfg.obs_size))
+    chex.assert_shape(batch.action_u, (b, cfg.action_size))
+    chex.assert_shape([batch.reward, batch.terminal, batch.truncated], (b,))
+    next_u, next_log_prob = apply_policy(cfg, actor_params, batch.next_obs).sample_and_log_prob(key)
+    next_q = jnp.min(apply_critic(cfg, target_critic_params, batch.next_obs, next_u), axis=0)
+    chex.assert_shape([next_q, next_log_prob], (b,))
+    target = td_target(
+        batch.reward, batch.terminal, next_q, next_log_prob, alpha, cfg.discount, cfg.reward_scale
+    )
+    target = jax.lax.stop_gradient(target)
+    q = apply_critic(cfg, critic_params, batch.obs, batch.action_u)
+    chex.assert_shape(q, (cfg.num_critics, b))
+    loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1))
+    return loss, {"q_mean": jnp.mean(q), "target_q_mean": jnp.mean(target)}
+
+
+def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig):
+    """mean_b [alpha * log pi(u|s) - min_i Q_i(s, u)], u ~ pi(.|s) reparameterised."""
+    b = obs.shape[0]
+    chex.assert_shape(obs, (b, cfg.obs_size))
+    u, log_prob = apply_policy(cfg, actor_params, obs).sample_and_log_prob(key)
+    chex.assert_shape(u, (b, cfg.action_size))
+    chex.assert_shape(log_prob, (b,))
+    q = jnp.min(apply_critic(cfg, critic_params, obs, u), axis=0)
+    loss = jnp.mean(alpha * log_prob - q)
+    return loss, {"log_prob": log_prob}
+
+
+def temperature_loss(log_alpha, log_prob, target_entropy):
+    """-mean_b log_alpha * (log pi + target_entropy), no gradient through log pi."""
+    chex.assert_rank(log_alpha, 0)
+    chex.assert_rank(log_prob, 1)
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+
+# ------------------------------------------------------------------------------------------------
+# Updates
+# ------------------------------------------------------------------------------------------------
+
+
+@jax.jit
+def update(agent: SACAgent, batch: Transition):
+    """One SAC update; returns (new agent, metrics dict of scalars)."""
+    cfg = agent.cfg
+    opt = make_optimizer(cfg)
+    rng, k_critic, k_actor = jax.random.split(agent.rng, 3)
+    alpha = jnp.exp(agent.log_alpha)
+
+    (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        agent.critic_params, agent.target_critic_params, agent.actor_params, alpha, batch, k_critic, cfg
+    )
+    c_updates, critic_opt_state = opt.update(c_grads, agent.critic_opt_state, agent.critic_params)
+    critic_params = optax.apply_updates(agent.critic_params, c_updates)
+
+    (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        agent.actor_params, critic_params, alpha, batch.obs, k_actor, cfg
+    )
+    a_updates, actor_opt_state = opt.update(a_grads, agent.actor_opt_state, agent.actor_params)
+    actor_params = optax.apply_updates(agent.actor_params, a_updates)
+
+    target_entropy = cfg.resolved_target_entropy()
+    t_loss, t_grad = jax.value_and_grad(temperature_loss)(agent.log_alpha, a_aux["log_prob"], target_entropy)
+    t_updates, temp_opt_state = opt.update(t_grad, agent.temp_opt_state, agent.log_alpha)
+    log_alpha = optax.apply_updates(agent.log_alpha, t_updates)
+
+    step = agent.step + 1
+    do_target = (step % cfg.target_update_period) == 0
+    target_critic_params = jax.tree.map(
+        lambda t, c: jnp.where(do_target, cfg.tau * c + (1.0 - cfg.tau) * t, t),
+        agent.target_critic_params,
+        critic_params,
+    )
+    metrics = {
+        "critic_loss": c_loss,
+        "actor_loss": a_loss,
+        "temperature_loss": t_loss,
+        "alpha": alpha,
+        "entropy": -jnp.mean(a_aux["log_prob"]),
+        "q_mean": c_aux["q_mean"],
+        "target_q_mean": c_aux["target_q_mean"],
+        "lr": triangular_lr(cfg)(agent.step),
+        "target_updated": do_target.astype(jnp.float32),
+    }
+    new_agent = agent.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=target_critic_params,
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        temp_opt_state=temp_opt_state,
+        log_alpha=log_alpha,
+        rng=rng,
+        step=step,
+    )
+    return new_agent, metrics
+
+
+@jax.jit
+def update_many(agent: SACAgent, batches: Transition):
+    """`update` over the leading axis of `batches` with `lax.scan`; metrics are stacked per update."""
+    return jax.lax.scan(update, agent, batches)
+
+
+@functools.partial(jax.jit, static_argnames=("num_updates",))
+def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int):
+    """`num_updates` updates, each on a fresh uniform minibatch of `cfg.batch_size` from `buffer`.
+
+    Minibatch keys are split from the agent's rng, so a seed still reproduces the run.
+    """
+
+    def body(agent, _):
+        rng, k_sample = jax.random.split(agent.rng)
+        batch = replay_sample(buffer, k_sample, agent.cfg.batch_size)
+        return update(agent.replace(rng=rng), batch)
+
+    return jax.lax.scan(body, agent, None, length=num_updates)
+
+
+@functools.partial(jax.jit, static_argnames=("deterministic", "cfg"))
+def act(agent_or_actor_params, obs, rng, deterministic: bool = False, cfg: SACConfig | None = None):
+    """Action u in [0, 1]^action_size: a sample (training) or the mode (deterministic inference).
+
+    Pass an `SACAgent`, or actor params together with `cfg`. `obs` may be (obs_size,) or batched.
+    """
+    if isinstance(agent_or_actor_params, SACAgent):
+        cfg = agent_or_actor_params.cfg
+        actor_params = agent_or_actor_params.actor_params
+    else:
+        if cfg is None:
+            raise ValueError("act(actor_params, ...) needs cfg=SACConfig(...)")
+        actor_params = agent_or_actor_params
+    dist = apply_policy(cfg, actor_params, obs)
+    if deterministic:
+        return dist.mode()
+    return dist.sample(_raw_key(rng))

@@ -1,0 +1,304 @@
+"""The vectorised MJX environment: flexible arm + vendor ID controller + the paper's MDP.
+
+Written for one env (`reset(rng)`, `step(state, u)`) and vmapped outside. Per 20 Hz step:
+`mdp.apply_action` (scale -> 4 Hz filter -> corrected, clipped reference), the controller's
+Hermite segment and its inverse-dynamics feed-forward on the nominal rigid model (vmapped over
+the inner steps, recomputed every `ff_period` ms), then a `lax.scan` over the 1 kHz inner steps
+(PD on link-side encoders + smooth Coulomb friction + `mjx.step`), then reward, safety check and
+the next state. The same control law and MDP functions run on the CPU real robot.
+
+Episode convention (shared with the real-robot loop): the episode follows one reference of
+length L; at step t (0 <= t <= L-2) the action corrects point t+1. `truncated` is set when point
+L-1 has been reached (trajectory end: the critic bootstraps through it); `terminal` is set on a
+safety abort (path tolerance, joint limit, non-finite state: no bootstrap). Every reset draws a
+fresh trajectory index from the on-device bank.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from srcp_jax import baxter_facts as bf
+from srcp_jax import controller as ctl
+from srcp_jax import mdp
+from srcp_jax import model as model_lib
+
+ABORT_NONE, ABORT_PATH, ABORT_LIMIT, ABORT_NONFINITE = 0, 1, 2, 3
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig:
+    """Per-episode domain randomisation (multiplicative U(lo, hi) unless noted). Chosen from
+    engineering judgement about the [S]/[E] parameters, not from the real robot's hidden
+    distribution; the hand payload is never randomised (the payload test stays unseen)."""
+
+    enabled: bool = False
+    link_mass: tuple = (0.9, 1.1)
+    sea_stiffness: tuple = (0.8, 1.2)
+    sea_damping: tuple = (0.5, 2.0)
+    rotor_inertia: tuple = (0.7, 1.4)
+    motor_viscous: tuple = (0.5, 2.0)
+    motor_coulomb: tuple = (0.5, 2.0)
+    s1_spring_stiffness: tuple = (0.8, 1.2)
+    s1_spring_ref_shift: tuple = (-0.08, 0.08)
+    latency_ms: tuple = (0, 8)
+    encoder_noise_q: float = 2e-4
+    encoder_noise_qd: float = 4e-3
+
+
+@flax.struct.dataclass
+class PhysParams:
+    """The physical parameters that vary per episode (mapped onto mjx.Model fields)."""
+
+    body_mass: jnp.ndarray
+    body_inertia: jnp.ndarray
+    tendon_stiffness: jnp.ndarray
+    tendon_damping: jnp.ndarray
+    dof_armature: jnp.ndarray
+    dof_damping: jnp.ndarray
+    jnt_stiffness: jnp.ndarray
+    qpos_spring: jnp.ndarray
+    coulomb: jnp.ndarray  # (7,)
+    latency: jnp.ndarray  # () int32, inner steps
+    noise_q: jnp.ndarray
+    noise_qd: jnp.ndarray
+
+
+@flax.struct.dataclass
+class EnvState:
+    data: mjx.Data
+    phys: PhysParams
+    seg: tuple  # (q0, v0, q1, v1) of the last commanded segment
+    carry: mdp.ControlCarry
+    hist: mdp.History
+    traj: jnp.ndarray  # () int32 index into the bank
+    t: jnp.ndarray  # () int32
+    obs: jnp.ndarray  # (112,)
+    reward: jnp.ndarray
+    terminal: jnp.ndarray  # safety abort
+    truncated: jnp.ndarray  # trajectory end
+    metrics: dict
+    rng: jnp.ndarray
+
+
+class MJXEnv:
+    """Static things only: models, index arrays, configs, the trajectory bank on device."""
+
+    obs_size = mdp.OBS_SIZE
+    action_size = mdp.ACTION_SIZE
+
+    def __init__(self, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
+                 mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),
+                 ctl_cfg: ctl.ControllerConfig = ctl.ControllerConfig(),
+                 params: model_lib.ArmParams = model_lib.ArmParams(),
+                 randomization: RandomizationConfig = RandomizationConfig(),
+                 path_tolerance: float = 0.35, limit_margin: float = 0.02,
+                 construction: str = "rotor", ff_batch: Optional[str] = None):
+        if ctl_cfg.kind != "id":
+            raise ValueError("the MJX env runs the vendor ID controller (kind='id')")
+        bank_q = np.asarray(bank_q, np.float32)
+        if bank_q.ndim != 3 or bank_q.shape[-1] != 7 or bank_qd is None or np.shape(bank_qd) != bank_q.shape:
+            raise ValueError(f"trajectory bank must be (N, T, 7) positions and velocities, got {bank_q.shape}")
+        self.mdp_cfg, self.ctl_cfg, self.params, self.dr = mdp_cfg, ctl_cfg, params, randomization
+        if ff_batch is None:
+            ff_batch = "map" if jax.default_backend() == "cpu" else "vmap"
+        if ff_batch not in ("map", "vmap"):
+            raise ValueError(f"ff_batch must be 'map' or 'vmap', got {ff_batch!r}")
+        self.ff_batch = ff_batch
+        self.path_tolerance, self.limit_margin = path_tolerance, limit_margin
+        self.m_cpu = model_lib.load_model_from_xml(model_lib.build_mjcf(params, construction=construction))
+        self.idx = model_lib.arm_index(self.m_cpu)
+        if self.idx.serial:
+            raise ValueError("the MJX env uses the 'rotor' construction (link hinge = encoder)")
+        self.mx = mjx.put_model(self.m_cpu)
+        self.nom_cpu = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(params))
+        self.nx = mjx.put_model(self.nom_cpu)
+        self.bank_q = jnp.asarray(bank_q)
+        self.bank_qd = jnp.asarray(np.asarray(bank_qd, np.float32))
+        self.bank_len = jnp.asarray(np.asarray(bank_len, np.int32))
+        self.num_traj = int(bank_q.shape[0])
+        self.link_qpos = jnp.asarray(self.idx.link_qpos)
+        self.link_dof = jnp.asarray(self.idx.link_dof)
+        self.motor_qpos = jnp.asarray(self.idx.motor_qpos)
+        self.motor_dof = jnp.asarray(self.idx.motor_dof)
+        self.act = jnp.asarray(self.idx.actuator)
+        self.s1_jnt = mujoco.mj_name2id(self.m_cpu, mujoco.mjtObj.mjOBJ_JOINT, "left_s1")
+        self.arm_bodies = np.array([mujoco.mj_name2id(self.m_cpu, mujoco.mjtObj.mjOBJ_BODY, n)
+                                    for n in list(bf.LINK_NAMES) + ["left_hand"]])
+        self.sea_tendons = np.array([mujoco.mj_name2id(self.m_cpu, mujoco.mjtObj.mjOBJ_TENDON, j + "_sea")
+                                     for j in bf.JOINT_NAMES])
+
+    # ------------------------------------------------------------------ physical parameters
+    def nominal_phys(self) -> PhysParams:
+        m = self.m_cpu
+        return PhysParams(
+            body_mass=jnp.asarray(m.body_mass, jnp.float32), body_inertia=jnp.asarray(m.body_inertia, jnp.float32),
+            tendon_stiffness=jnp.asarray(m.tendon_stiffness, jnp.float32),
+            tendon_damping=jnp.asarray(m.tendon_damping, jnp.float32),
+            dof_armature=jnp.asarray(m.dof_armature, jnp.float32), dof_damping=jnp.asarray(m.dof_damping, jnp.float32),
+            jnt_stiffness=jnp.asarray(m.jnt_stiffness, jnp.float32), qpos_spring=jnp.asarray(m.qpos_spring, jnp.float32),
+            coulomb=jnp.asarray(self.params.motor_coulomb, jnp.float32), latency=jnp.int32(0),
+            noise_q=jnp.float32(0.0), noise_qd=jnp.float32(0.0))
+
+    def randomize(self, rng: jnp.ndarray) -> PhysParams:
+        """Pure (model, rng) -> per-episode physical parameters."""
+        p, dr = self.nominal_phys(), self.dr
+        if not dr.enabled:
+            return p
+        ks = jax.random.split(rng, 10)
+
+        def u(k, r, shape):
+            return jax.random.uniform(k, shape, minval=r[0], maxval=r[1])
+
+        ms = jnp.ones_like(p.body_mass).at[self.arm_bodies].set(u(ks[0], dr.link_mass, (8,)))
+        md = self.motor_dof
+        return p.replace(
+            body_mass=p.body_mass * ms, body_inertia=p.body_inertia * ms[:, None],
+            tendon_stiffness=p.tendon_stiffness.at[self.sea_tendons].multiply(u(ks[1], dr.sea_stiffness, (7,))),
+            tendon_damping=p.tendon_damping.at[self.sea_tendons].multiply(u(ks[2], dr.sea_damping, (7,))),
+            dof_armature=p.dof_armature.at[md].multiply(u(ks[3], dr.rotor_inertia, (7,))),
+            dof_damping=p.dof_damping.at[md].multiply(u(ks[4], dr.motor_viscous, (7,))),
+            coulomb=p.coulomb * u(ks[5], dr.motor_coulomb, (7,)),
+            jnt_stiffness=p.jnt_stiffness.at[self.s1_jnt].multiply(u(ks[6], dr.s1_spring_stiffness, ())),
+            qpos_spring=p.qpos_spring.at[self.link_qpos[1]].add(u(ks[7], dr.s1_spring_ref_shift, ())),
+            latency=jax.random.randint(ks[8], (), dr.latency_ms[0], dr.latency_ms[1] + 1),
+            noise_q=jnp.float32(dr.encoder_noise_q), noise_qd=jnp.float32(dr.encoder_noise_qd))
+
+    def _model(self, phys: PhysParams) -> mjx.Model:
+        return self.mx.replace(body_mass=phys.body_mass, body_inertia=phys.body_inertia,
+                               tendon_stiffness=phys.tendon_stiffness, tendon_damping=phys.tendon_damping,
+                               dof_armature=phys.dof_armature, dof_damping=phys.dof_damping,
+                               jnt_stiffness=phys.jnt_stiffness, qpos_spring=phys.qpos_spring)
+
+    # ------------------------------------------------------------------ helpers
+    def _read(self, d: mjx.Data):
+        return d.qpos[self.link_qpos], d.qvel[self.link_dof]
+
+    def _encoders(self, rng, phys, q, qd):
+        k1, k2 = jax.random.split(rng)
+        return (q + phys.noise_q * jax.random.normal(k1, (7,)), qd + phys.noise_qd * jax.random.normal(k2, (7,)))
+
+    def _ref(self, traj, t):
+        L = self.bank_len[traj]
+        return mdp.reference_window(self.bank_q[traj], self.bank_qd[traj], L, t)
+
+    def _equilibrium(self, m: mjx.Model, q0: jnp.ndarray) -> mjx.Data:
+        d = mjx.make_data(m)
+        qpos = d.qpos.at[self.link_qpos].set(q0).at[self.motor_qpos].set(q0)
+        d = mjx.forward(m, d.replace(qpos=qpos))
+        load = d.qfrc_bias[self.link_dof] - d.qfrc_passive[self.link_dof]
+        k = m.tendon_stiffness[self.sea_tendons]
+        qpos = qpos.at[self.motor_qpos].set(q0 + load / k)
+        return mjx.forward(m, d.replace(qpos=qpos))
+
+    def feedforward(self, q_i, qd_i, qdd_i):
+        """Nominal-model ID at the interpolated references (K, 7) -> (K, 7), every ff_period."""
+        cfg = self.ctl_cfg
+        sel = jnp.arange(0, q_i.shape[0], cfg.ff_period)
+        d0 = mjx.make_data(self.nx)
+
+        def one(q, qd, qdd):
+            return mjx.inverse(self.nx, d0.replace(qpos=q, qvel=qd, qacc=qdd)).qfrc_inverse
+
+        args = (q_i[sel], qd_i[sel], qdd_i[sel])
+        if self.ff_batch == "vmap":  # GPU: one batched call
+            tau = jax.vmap(one)(*args)
+        else:  # CPU: vmapped MJX is pathologically slow there (platform notes); scan instead
+            tau = jax.lax.map(lambda a: one(*a), args)
+        ff = tau - ctl.s1_spring_estimate(cfg, q_i[sel], xp=jnp)
+        return jnp.repeat(ff, cfg.ff_period, axis=0, total_repeat_length=q_i.shape[0])
+
+    def physics_segment(self, m: mjx.Model, d: mjx.Data, phys: PhysParams, seg_prev, seg, rng):
+        """Run the inner 1 kHz loop for one 20 Hz segment (lax.scan over substeps)."""
+        cfg = self.ctl_cfg
+        q_i, qd_i, qdd_i = ctl.segment_reference(cfg, seg_prev, seg, phys.latency, xp=jnp)
+        ff = self.feedforward(q_i, qd_i, qdd_i)
+        noise = phys.noise_q * jax.random.normal(rng, (cfg.substeps, 7))
+
+        def inner(d, x):
+            f, qi, qdi, n = x
+            q, qd = self._read(d)
+            tau = ctl.feedback_torque(cfg, f, qi, qdi, q + n, qd, xp=jnp)
+            fr = -phys.coulomb * jnp.tanh(d.qvel[self.motor_dof] / self.params.coulomb_vel_eps)
+            d = d.replace(ctrl=d.ctrl.at[self.act].set(tau),
+                          qfrc_applied=d.qfrc_applied.at[self.motor_dof].set(fr))
+            return mjx.step(m, d), None
+
+        d, _ = jax.lax.scan(inner, d, (ff, q_i, qd_i, noise))
+        return d
+
+    # ------------------------------------------------------------------ API
+    def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> EnvState:
+        rng, k_traj, k_phys, k_obs = jax.random.split(rng, 4)
+        if traj is None:
+            traj = jax.random.randint(k_traj, (), 0, self.num_traj)
+        traj = jnp.asarray(traj, jnp.int32)
+        phys = self.randomize(k_phys)
+        m = self._model(phys)
+        p_r0, p_r1, p_r2 = self._ref(traj, 0)
+        q0 = p_r0[:7]
+        d = self._equilibrium(m, q0)
+        q, qd = self._encoders(k_obs, phys, *self._read(d))
+        p_o = jnp.concatenate([q, qd])
+        hist = mdp.history_init(p_o)
+        carry = mdp.carry_init(self.mdp_cfg, p_r0[:7], p_r0[7:])
+        obs = mdp.make_obs(self.mdp_cfg, hist, p_r0, p_r1, p_r2)
+        z7 = jnp.zeros(7)
+        metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
+                   "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+        return EnvState(data=d, phys=phys, seg=(q0, p_r0[7:], q0, p_r0[7:]), carry=carry, hist=hist, traj=traj,
+                        t=jnp.int32(0), obs=obs, reward=jnp.float32(0.0), terminal=jnp.bool_(False),
+                        truncated=jnp.bool_(False), metrics=metrics, rng=rng)
+
+    def step(self, state: EnvState, u: jnp.ndarray) -> EnvState:
+        cfg = self.mdp_cfg
+        rng, k_phys, k_obs = jax.random.split(state.rng, 3)
+        m = self._model(state.phys)
+        t = state.t
+        _, p_r1, _ = self._ref(state.traj, t)
+        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:])
+        seg = (state.seg[2], state.seg[3], q_f, qd_f)
+        d = self.physics_segment(m, state.data, state.phys, state.seg, seg, k_phys)
+        q_true, qd_true = self._read(d)
+        q, qd = self._encoders(k_obs, state.phys, q_true, qd_true)
+        r, rm = mdp.reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
+        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        path = jnp.any(jnp.abs(q_true - q_f) > self.path_tolerance)
+        lo, hi = jnp.asarray(bf.Q_LOWER), jnp.asarray(bf.Q_UPPER)
+        limit = jnp.any((q_true < lo - self.limit_margin) | (q_true > hi + self.limit_margin))
+        reason = jnp.where(~finite, ABORT_NONFINITE, jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, 0)))
+        terminal = reason > 0
+        t1 = t + 1
+        L = self.bank_len[state.traj]
+        truncated = (t1 >= L - 1) & ~terminal
+        # keep the state finite after a divergence (the episode is over anyway)
+        q = jnp.where(finite, q, state.hist.p_o[2, :7])
+        qd = jnp.where(finite, qd, state.hist.p_o[2, 7:])
+        r = jnp.where(finite, r, 0.0)
+        hist = mdp.history_push(state.hist, jnp.concatenate([q, qd]), a_applied)
+        p_r_t, p_r_n1, p_r_n2 = self._ref(state.traj, t1)
+        obs = mdp.make_obs(cfg, hist, p_r_t, p_r_n1, p_r_n2)
+        clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
+        metrics = {"e_q": rm["e_q"], "e_v": rm["e_v"], "abs_err_q": rm["abs_err_q"], "abs_err_v": rm["abs_err_v"],
+                   "abort_reason": reason.astype(jnp.int32), "clipped": clipped}
+        return state.replace(data=d, seg=seg, carry=carry, hist=hist, t=t1, obs=obs, reward=r.astype(jnp.float32),
+                             terminal=terminal, truncated=truncated, metrics=metrics, rng=rng)
+
+    def step_autoreset(self, state: EnvState, u: jnp.ndarray):
+        """step, then reset (fresh trajectory) where the episode ended. Returns (transition_state,
+        next_state): the first holds obs/reward/flags of the finished step, the second the state
+        to continue from."""
+        nxt = self.step(state, u)
+        done = nxt.terminal | nxt.truncated
+        rng, k = jax.random.split(nxt.rng)
+        fresh = self.reset(k)
+        cont = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt.replace(rng=rng))
+        return nxt, cont
