@@ -51,9 +51,9 @@ class ArmParams:
       sea_stiffness   [S] RPI model: 843 Nm/rad S0-E1, 250 Nm/rad wrists.
       sea_damping     [E] spring-side damping, Nm s/rad (SEA springs are lightly damped).
       rotor_inertia   [E] reflected rotor inertia (armature of the motor hinge), kg m^2. RPI assumes
-                      1.58e-4 with gear ratio 1 (a placeholder); with Baxter's harmonic drives the
-                      reflected value is orders larger. Chosen so the motor-side modes are
-                      ~15-25 Hz, well below the 1 kHz loop.
+                      1.58e-4 with gear ratio 1 (a placeholder); through a ~100:1 harmonic drive a
+                      1e-4 kg m^2 rotor reflects as ~1 kg m^2. Defaults 0.8..0.03 give motor-side
+                      modes of 5-15 Hz, well below the 1 kHz loop.
       motor_viscous   [E] motor-side viscous friction, Nm s/rad.
       motor_coulomb   [E] motor-side Coulomb friction, Nm (Klampt's fitted dry friction is 0-4 Nm).
       coulomb_vel_eps [E] velocity scale of the smooth Coulomb model tau = -Fc tanh(v / eps), rad/s.
@@ -70,9 +70,9 @@ class ArmParams:
 
     sea_stiffness: _T7 = _t(bf.SEA_STIFFNESS)
     sea_damping: _T7 = (3.0, 3.0, 2.0, 2.0, 0.5, 0.5, 0.3)
-    rotor_inertia: _T7 = (0.12, 0.12, 0.06, 0.06, 0.012, 0.012, 0.006)
-    motor_viscous: _T7 = (4.0, 4.0, 2.5, 2.5, 0.6, 0.6, 0.3)
-    motor_coulomb: _T7 = (1.5, 2.0, 1.5, 1.2, 0.5, 0.5, 0.2)
+    rotor_inertia: _T7 = (0.8, 0.6, 0.3, 0.3, 0.05, 0.05, 0.03)
+    motor_viscous: _T7 = (2.0, 2.0, 1.5, 1.5, 0.3, 0.3, 0.15)
+    motor_coulomb: _T7 = (1.0, 1.5, 1.0, 0.8, 0.3, 0.3, 0.15)
     coulomb_vel_eps: float = 0.05
     s1_spring_stiffness: float = 20.0
     s1_spring_ref: float = -1.85
