@@ -205,6 +205,7 @@ class RealRobot:
         if cfg.kind == "id":
             ff = ctl.feedforward_cpu(cfg, self._nominal, q_i, qd_i, qdd_i)
         nq = self.__hidden["noise_q"]
+        n_phys = max(1, int(round(cfg.inner_dt / m.opt.timestep)))  # physics steps per 1 kHz tick
         for k in range(cfg.substeps):
             q = idx.link_q(d.qpos)
             qd = idx.link_qd(d.qvel)
@@ -215,9 +216,10 @@ class RealRobot:
             else:
                 f = self._nominal.gravity(q)[0] - ctl.s1_spring_estimate(cfg, q[None])[0]
             d.ctrl[idx.actuator] = ctl.feedback_torque(cfg, f, q_i[k], qd_i[k], q, qd)
-            d.qfrc_applied[idx.motor_dof] = -self._fc * np.tanh(d.qvel[idx.motor_dof] / self._eps)
-            mujoco.mj_step(m, d)
-        self.physics_steps += cfg.substeps
+            for _ in range(n_phys):
+                d.qfrc_applied[idx.motor_dof] = -self._fc * np.tanh(d.qvel[idx.motor_dof] / self._eps)
+                mujoco.mj_step(m, d)
+        self.physics_steps += cfg.substeps * n_phys
         self._seg = seg
         self._t += self.dt
 

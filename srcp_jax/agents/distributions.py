@@ -15,12 +15,18 @@ Fast Beta sampling with an implicit-reparameterisation gradient
 (shared/reference/platform_notes.md): its gamma gradient iterates a series / continued fraction
 until every element converges. Here a Beta sample is x = G1 / (G1 + G2), Gi ~ Gamma(shape_i), with
 
-* forward: Marsaglia & Tsang (2000) with a FIXED number of proposals (`num_proposals`, default 4)
-  and no loop; shapes a < 1 are boosted, G(a) = G(a + 1) * U^(1/a). Everything is kept in log
-  space (log G), so shapes down to 1e-4 neither underflow nor give 0/0, and x = sigmoid(log G1 -
-  log G2). At shape >= 1 one proposal is accepted with probability >= 0.951 (measured, shape 1),
-  so all four proposals fail with probability <= 0.049^4 = 6e-6 per variate; the sample then
-  falls back to the proposal centre exp(log(a - 1/3)) (a bias below 6e-6 in total variation).
+* forward: Marsaglia & Tsang (2000), exact rejection from a normal proposal, with a FIXED cost and
+  no loop. Shapes a < 1 are boosted, G(a) = G(a + 1) * U^(1/a), so the rejection step always sees
+  a shape a' >= 1, where one proposal is accepted with probability >= 0.9517 (numerical
+  integration at a' = 1; 0.982 at 2, 0.994 at 5). Stage 1 gives every element `num_proposals` = 2
+  proposals; stage 2 gathers the still-rejected elements (at most 0.24% expected; a static budget
+  of 16 + n/64 slots) and gives them 4 fresh proposals. An element whose 6 proposals all fail
+  (probability <= 0.049^6 = 1.4e-8) keeps the fallback exp(log(a' - 1/3)), a bias of that size
+  in total variation. The boost's uniform is recycled from the accepted proposal (given
+  acceptance of (x, u) with probability A(x), u / A(x) is uniform and independent of x), normals
+  come from Box-Muller (exp/log/sin are cheap on XLA:CPU, erfinv is not), random words from one
+  threefry hash call. Everything is kept in log space (log G), so shapes down to 1e-4 neither
+  underflow nor give 0/0, and x = sigmoid(log G1 - log G2).
 * gradient: implicit reparameterisation (Figurnov et al. 2018) of the boosted variate
   z ~ Gamma(a') with a' = a + [a < 1] >= 1, dz/da' = -(dP(a', z)/da') / p(z; a'), combined with the
   exact pathwise derivative of the boost factor (d/da of log(U)/a = -log(U)/a^2). (z, U) is a valid
@@ -38,8 +44,10 @@ until every element converges. Here a Beta sample is x = G1 / (G1 + G2), Gi ~ Ga
       `scipy.special.gammaincinv` on a' in [1, 4e4], normal scores in [-6.5, 6.5]; maximum
       relative error 4.1e-4 on that domain (also on a random hold-out grid).
   The Beta gradient is then dx/dalpha = x (1 - x) d log G1/dalpha, dx/dbeta = -x (1 - x) d log G2/dbeta.
-  Cost: ~70 flops per element, no loops; the gradient is attached with `jax.custom_jvp`, so it is
-  evaluated only when the shape parameters are actually differentiated.
+  Cost: ~100 flops per element, no loops; the gradient is attached with `jax.custom_jvp`, so it is
+  evaluated only when the shape parameters are actually differentiated. lgamma, digamma and
+  trigamma are replaced by cheap shifted asymptotic series (`lgamma_pos` etc.; XLA's versions cost
+  ~8 ns per element on CPU, a log ~0.5 ns).
 
 Conventions
 -----------

@@ -274,7 +274,10 @@ class MJXEnv:
         path = jnp.any(jnp.abs(q_true - q_f) > self.path_tolerance)
         lo, hi = jnp.asarray(bf.Q_LOWER), jnp.asarray(bf.Q_UPPER)
         limit = jnp.any((q_true < lo - self.limit_margin) | (q_true > hi + self.limit_margin))
-        reason = jnp.where(~finite, ABORT_NONFINITE, jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, 0)))
+        # astype: the Python-int branches make `reason` (and so `terminal`) weakly typed, which differs from
+        # reset's strong jnp.bool_ and made a jitted step retrace on its second call.
+        reason = jnp.where(~finite, ABORT_NONFINITE,
+                           jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, 0))).astype(jnp.int32)
         terminal = reason > 0
         t1 = t + 1
         L = self.bank_len[state.traj]
