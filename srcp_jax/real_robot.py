@@ -180,6 +180,8 @@ class RealRobot:
         if not self._idx.serial:
             spring[1] = -m.jnt_stiffness[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "left_s1")] * (
                 q0[1] - m.qpos_spring[self._idx.link_qpos[1]])
+        else:  # serial: the assist spring is a tendon; its torque on the link is in qfrc_passive here
+            spring = d.qfrc_passive[self._idx.link_dof].copy()
         d.qpos[:] = model_lib.static_equilibrium(m, self._idx, q0, grav - spring)
         d.qvel[:] = 0.0
         mujoco.mj_forward(m, d)

@@ -1,0 +1,58 @@
+"""SAC with a Beta policy (Pavlichenko & Behnke 2022): distributions, networks, agent, replay."""
+
+from srcp_jax.agents.distributions import Beta, TanhGaussianUnit, beta_entropy, beta_log_prob, beta_mode, sample_beta
+from srcp_jax.agents.replay import (
+    HostReplay,
+    ReplayBuffer,
+    Transition,
+    example_transition,
+    replay_init,
+    replay_insert,
+    replay_sample,
+)
+from srcp_jax.agents.sac import (
+    SACAgent,
+    SACConfig,
+    act,
+    actor_loss,
+    apply_critic,
+    apply_policy,
+    create_agent,
+    critic_loss,
+    td_target,
+    temperature_loss,
+    triangular_lr,
+    update,
+    update_from_replay,
+    update_many,
+)
+
+__all__ = [
+    "Beta",
+    "TanhGaussianUnit",
+    "beta_entropy",
+    "beta_log_prob",
+    "beta_mode",
+    "sample_beta",
+    "HostReplay",
+    "ReplayBuffer",
+    "Transition",
+    "example_transition",
+    "replay_init",
+    "replay_insert",
+    "replay_sample",
+    "SACAgent",
+    "SACConfig",
+    "act",
+    "actor_loss",
+    "apply_critic",
+    "apply_policy",
+    "create_agent",
+    "critic_loss",
+    "td_target",
+    "temperature_loss",
+    "triangular_lr",
+    "update",
+    "update_from_replay",
+    "update_many",
+]

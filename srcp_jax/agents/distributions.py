@@ -100,7 +100,8 @@ _WH_CORRECTION = np.array(
 # ~0.5 ns for log and ~0.3 ns for a division, and the Beta log-prob and its gradient need six of
 # them per action dimension. For x > 0 we shift by 6 (fixed cost, no loop) and use the asymptotic
 # series at x + 6 >= 6, whose first omitted terms are below 3e-9. Accuracy against scipy (tested):
-# ~1e-6 absolute for lgamma, ~1e-6 relative for digamma/trigamma over [1e-4, 1e4].
+# lgamma within 4e-6 relative + 5e-6 absolute, digamma within 4e-5 relative (near its root) + 1e-5
+# absolute, trigamma within 1e-5 relative, over [1e-4, 1e3] in float32.
 
 _SHIFT = 6
 _HALF_LOG_2PI = float(0.5 * np.log(2.0 * np.pi))

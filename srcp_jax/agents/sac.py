@@ -210,7 +210,12 @@ def _raw_key(rng):
 
 
 def create_agent(rng: jax.Array, cfg: SACConfig = SACConfig()) -> SACAgent:
-    rng = _raw_key(rng)
+    """Fresh agent: network init from `rng`, target = critic, log_alpha = log(init_temperature)."""
+    return _create_agent(_raw_key(rng), cfg)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _create_agent(rng, cfg):
     rng, k_actor, k_critic = jax.random.split(rng, 3)
     actor_params = init_actor(k_actor, _actor(cfg), cfg.obs_size)
     critic_params = init_critic(k_critic, _critic(cfg), cfg.obs_size, cfg.action_size)
