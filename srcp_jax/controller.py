@@ -40,7 +40,7 @@ class ControllerConfig:
 
     kind: str = "id"
     kp: tuple = (70.0, 280.0, 150.0, 220.0, 60.0, 110.0, 80.0)
-    kd: tuple = (3.5, 14.0, 7.5, 11.0, 1.8, 3.3, 2.4)
+    kd: tuple = (2.1, 2.8, 1.5, 2.2, 0.3, 0.55, 0.8)
     kpv: tuple = (2.0,) * 7  # velocity-PD outer gain (JTAS velocity mode default kp 2.0)
     kv: tuple = (25.0, 25.0, 12.0, 12.0, 2.0, 2.0, 0.8)
     ff_period: int = 1  # inner steps between feed-forward recomputations (1 = every 1 ms)

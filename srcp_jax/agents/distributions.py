@@ -34,7 +34,7 @@ until every element converges. Here a Beta sample is x = G1 / (G1 + G2), Gi ~ Ga
   dz/da', which is needed only for a' >= 1:
     - z < 1: the convergent series of the lower incomplete gamma function and its a-derivative,
       d log z / da = -e^z [(log z - psi(a)) S1 - S2], S_k = sum_n (-z)^n / (n! (a + n)^k)
-      (10 terms, truncation error < 1e-8);
+      (8 terms, relative truncation error < 3e-7);
     - z >= 1: the derivative of the Wilson-Hilferty cube-root map at a fixed normal score,
       dz/da ~= s^2 (3/2 - s/2 + 1/(6a)), s = (z/a)^(1/3), times a fitted correction
       1 + v^2 sum_ij C_ij T_i(eps/6.5) T_j(2v - 1) (Chebyshev T, v = a^(-1/2), eps the
@@ -74,7 +74,7 @@ SAMPLE_EPS = 1e-6
 DEFAULT_NUM_PROPOSALS = 2
 
 _SERIES_Z = 1.0  # below: series; at or above: Wilson-Hilferty x fitted correction
-_SERIES_TERMS = 10
+_SERIES_TERMS = 8  # truncation < 3e-7 relative for z < 1, shape >= 1
 _WH_EPS_CLIP = 6.5
 _WH_DEG_EPS, _WH_DEG_V = 8, 4
 # C[i, j] multiplies T_i(eps / 6.5) * T_j(2 v - 1) * v^2; refit with `_refit_wh_correction`.
@@ -126,8 +126,13 @@ def digamma_pos(x):
     inv = 1.0 / y
     inv2 = inv * inv
     series = jnp.log(y) - 0.5 * inv - inv2 * (1.0 / 12.0 - inv2 * (1.0 / 120.0 - inv2 * (1.0 / 252.0)))
-    shift = 1.0 / x + 1.0 / (x + 1.0) + 1.0 / (x + 2.0) + 1.0 / (x + 3.0) + 1.0 / (x + 4.0) + 1.0 / (x + 5.0)
-    return series - shift
+    # sum_k 1/(x + k), k < 6, as p'/p over two triples (2 divisions instead of 6)
+    x1, x2, x4, x5 = x + 1.0, x + 2.0, x + 4.0, x + 5.0
+    x3 = x + 3.0
+    p1, p2 = x * x1 * x2, x3 * x4 * x5
+    d1 = x1 * x2 + x * x2 + x * x1
+    d2 = x4 * x5 + x3 * x5 + x3 * x4
+    return series - (d1 / p1 + d2 / p2)
 
 
 def trigamma_pos(x):
@@ -168,27 +173,31 @@ def gamma_dlogz_dshape(shape, log_z):
     """
     a = shape
     dtype = a.dtype
-    z = jnp.exp(log_z)
-    # Series branch, evaluated at min(z, 1) so that the unused branch stays finite.
-    zs = jnp.minimum(z, _SERIES_Z)
+    # Series branch, evaluated at min(z, 1) so that the unused branch stays finite. Divisions are
+    # the expensive part on CPU: one reciprocal per term, term ratios are constants.
     log_zs = jnp.minimum(log_z, np.log(_SERIES_Z))
+    zs = jnp.exp(log_zs)
     term = jnp.ones_like(a)
-    s1 = 1.0 / a
-    s2 = 1.0 / (a * a)
+    r = 1.0 / a
+    s1 = r
+    s2 = r * r
     for n in range(1, _SERIES_TERMS + 1):
-        term = term * (-zs / n)
-        an = a + n
-        s1 = s1 + term / an
-        s2 = s2 + term / (an * an)
+        term = term * zs * (-1.0 / n)
+        r = 1.0 / (a + n)
+        tr = term * r
+        s1 = s1 + tr
+        s2 = s2 + tr * r
     series = -jnp.exp(zs) * ((log_zs - digamma_pos(a)) * s1 - s2)
     # Wilson-Hilferty branch, evaluated at max(z, 1).
-    zf = jnp.maximum(z, _SERIES_Z)
+    # Powers through exp/log: cbrt, sqrt and rsqrt stop XLA:CPU from vectorising the whole fusion.
+    log_zf = jnp.maximum(log_z, np.log(_SERIES_Z))
     log_a = jnp.log(a)
-    s = jnp.exp((jnp.maximum(log_z, np.log(_SERIES_Z)) - log_a) / 3.0)  # (z/a)^(1/3); cbrt is slow on CPU
-    g_wh = s * s * (1.5 - 0.5 * s + 1.0 / (6.0 * a))
-    eps = 3.0 * jnp.sqrt(a) * (s - 1.0 + 1.0 / (9.0 * a))
-    v = jax.lax.rsqrt(a)
-    t_eps = _chebyshev(jnp.clip(eps, -_WH_EPS_CLIP, _WH_EPS_CLIP) / _WH_EPS_CLIP, _WH_DEG_EPS)
+    inv_a = 1.0 / a
+    s = jnp.exp((log_zf - log_a) * (1.0 / 3.0))  # (z/a)^(1/3)
+    g_wh = s * s * (1.5 - 0.5 * s + inv_a * (1.0 / 6.0))
+    v = jnp.exp(-0.5 * log_a)  # a^(-1/2)
+    eps = 3.0 * (a * v) * (s - 1.0 + inv_a * (1.0 / 9.0))
+    t_eps = _chebyshev(jnp.clip(eps, -_WH_EPS_CLIP, _WH_EPS_CLIP) * (1.0 / _WH_EPS_CLIP), _WH_DEG_EPS)
     t_v = _chebyshev(2.0 * v - 1.0, _WH_DEG_V)
     coef = _WH_CORRECTION.astype(dtype)
     corr = jnp.zeros_like(a)
@@ -197,8 +206,8 @@ def gamma_dlogz_dshape(shape, log_z):
         for j in range(1, _WH_DEG_V + 1):
             row = row + coef[i, j] * t_v[j]
         corr = corr + row * t_eps[i]
-    fit = g_wh * (1.0 + v * v * corr) / zf
-    return jnp.where(z < _SERIES_Z, series, fit)
+    fit = g_wh * (1.0 + v * v * corr) * jnp.exp(-log_zf)
+    return jnp.where(log_z < np.log(_SERIES_Z), series, fit)
 
 
 @jax.custom_jvp
@@ -245,18 +254,18 @@ def _marsaglia_tsang_block(key, shape_prop, num_proposals):
     m = (k + 1) // 2  # Box-Muller pairs
     bits = _random_bits(key, (2 * m + k,) + shape_prop.shape)
     # Box-Muller (exact; ~10x cheaper than erfinv on XLA:CPU); |x| <= 5.9 with 24-bit uniforms.
-    radius = jnp.sqrt(-2.0 * jnp.log(_uniform_open(bits[:m], dtype)))
+    radius = jnp.exp(0.5 * jnp.log(-2.0 * jnp.log(_uniform_open(bits[:m], dtype))))  # sqrt, see below
     angle = np.asarray(2.0 * np.pi, dtype) * _uniform_open(bits[m : 2 * m], dtype)
     x = jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])[:k]
     log_u = jnp.log(_uniform_open(bits[2 * m :], dtype))
     d = shape_prop - 1.0 / 3.0
-    c = jax.lax.rsqrt(9.0 * d)
+    log_d = jnp.log(d)
+    c = jnp.exp(-0.5 * (np.log(9.0) + log_d))  # 1/sqrt(9d); sqrt/rsqrt de-vectorise XLA:CPU fusions
     t = 1.0 + c * x
     valid = t > 0.0
     log_v = 3.0 * jnp.log(jnp.where(valid, t, 1.0))
     log_accept = 0.5 * x * x + d - d * (t * t * t) + d * log_v  # log A(x) <= 0
     accept = valid & (log_u < log_accept)
-    log_d = jnp.log(d)
     log_z = log_d
     log_boost_u = log_u[k - 1]
     for i in reversed(range(k)):
@@ -283,12 +292,18 @@ def _sample_log_gamma_raw(key, shape, num_proposals, num_retry_proposals=4):
     key1, key2 = jax.random.split(key)
     accepted, log_z, log_u = _marsaglia_tsang_block(key1, flat, num_proposals)
     if num_retry_proposals > 0:
+        # Compaction without scatters (slow on XLA:CPU): rank the rejected elements by a cumsum,
+        # find the element of each retry slot by binary search, merge back by a gather.
         size = min(n, 16 + n // 64)
-        idx = jnp.nonzero(~accepted, size=size, fill_value=n)[0]
-        retry_shape = flat[jnp.minimum(idx, n - 1)]
+        rejected = ~accepted
+        rank = jnp.cumsum(rejected.astype(jnp.int32))  # rank[i] = number of rejected among 0..i
+        slot_elem = jnp.searchsorted(rank, jnp.arange(1, size + 1, dtype=jnp.int32), side="left")
+        retry_shape = flat[jnp.minimum(slot_elem, n - 1)]
         acc2, log_z2, log_u2 = _marsaglia_tsang_block(key2, retry_shape, num_retry_proposals)
-        log_z = log_z.at[idx].set(jnp.where(acc2, log_z2, log_z[jnp.minimum(idx, n - 1)]), mode="drop")
-        log_u = log_u.at[idx].set(jnp.where(acc2, log_u2, log_u[jnp.minimum(idx, n - 1)]), mode="drop")
+        slot = jnp.clip(rank - 1, 0, size - 1)
+        take = rejected & (rank <= size) & acc2[slot]
+        log_z = jnp.where(take, log_z2[slot], log_z)
+        log_u = jnp.where(take, log_u2[slot], log_u)
     return shape_prop, log_z.reshape(shape.shape), log_u.reshape(shape.shape)
 
 
