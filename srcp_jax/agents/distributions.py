@@ -19,14 +19,15 @@ until every element converges. Here a Beta sample is x = G1 / (G1 + G2), Gi ~ Ga
   no loop. Shapes a < 1 are boosted, G(a) = G(a + 1) * U^(1/a), so the rejection step always sees
   a shape a' >= 1, where one proposal is accepted with probability >= 0.9517 (numerical
   integration at a' = 1; 0.982 at 2, 0.994 at 5). Stage 1 gives every element `num_proposals` = 2
-  proposals; stage 2 gathers the still-rejected elements (at most 0.24% expected; a static budget
-  of 16 + n/64 slots) and gives them 4 fresh proposals. An element whose 6 proposals all fail
+  proposals; stage 2 gathers (top_k) the still-rejected elements (at most 0.24% expected; a static
+  budget of 16 + n/64 slots) and gives them 4 fresh proposals. An element whose 6 proposals all fail
   (probability <= 0.049^6 = 1.4e-8) keeps the fallback exp(log(a' - 1/3)), a bias of that size
   in total variation. The boost's uniform is recycled from the accepted proposal (given
   acceptance of (x, u) with probability A(x), u / A(x) is uniform and independent of x), normals
-  come from Box-Muller (exp/log/sin are cheap on XLA:CPU, erfinv is not), random words from one
-  threefry hash call. Everything is kept in log space (log G), so shapes down to 1e-4 neither
-  underflow nor give 0/0, and x = sigmoid(log G1 - log G2).
+  come from Box-Muller (exp/log/sin are cheap on XLA:CPU, erfinv is not), random words from jax's
+  own Threefry-2x32 hash written out as unrolled uint32 ops (`random_words`). Everything is kept
+  in log space (log G), so shapes down to 1e-4 neither underflow nor give 0/0, and
+  x = sigmoid(log G1 - log G2).
 * gradient: implicit reparameterisation (Figurnov et al. 2018) of the boosted variate
   z ~ Gamma(a') with a' = a + [a < 1] >= 1, dz/da' = -(dP(a', z)/da') / p(z; a'), combined with the
   exact pathwise derivative of the boost factor (d/da of log(U)/a = -log(U)/a^2). (z, U) is a valid
@@ -48,6 +49,12 @@ until every element converges. Here a Beta sample is x = G1 / (G1 + G2), Gi ~ Ga
   evaluated only when the shape parameters are actually differentiated. lgamma, digamma and
   trigamma are replaced by cheap shifted asymptotic series (`lgamma_pos` etc.; XLA's versions cost
   ~8 ns per element on CPU, a log ~0.5 ns).
+* XLA:CPU notes that shaped the code (each measured on the SAC update): jax's threefry primitive
+  lowers to a rolled while loop (~100 us per call on small arrays); cbrt, sqrt, rsqrt, tanh or a
+  concatenate inside a large elementwise fusion stop it from being vectorised (5-10x slower), so
+  powers go through exp/log, random words and proposals are kept as separate arrays, and the
+  actor's two output halves are separate Dense heads (`networks.Actor`); stage-2 compaction uses
+  top_k (cumsum/nonzero are ~5x slower); `optimization_barrier` is dropped by XLA:CPU before fusion.
 
 Conventions
 -----------
@@ -67,7 +74,6 @@ from __future__ import annotations
 import numpy as np
 import jax
 import jax.numpy as jnp
-from jax.extend.random import threefry_2x32
 from flax import struct
 
 SAMPLE_EPS = 1e-6
@@ -224,17 +230,59 @@ def _implicit_log_gamma_jvp(primals, tangents):
     return log_z, gamma_dlogz_dshape(shape, log_z) * shape_dot
 
 
-def _random_bits(key, shape):
-    """uint32 words; raw threefry keys go straight to the threefry hash (half the cost of
-    `jax.random.bits` on CPU, which spends one hash per word in its partitionable mode)."""
-    size = int(np.prod(shape))
+_THREEFRY_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry2x32_unrolled(k1, k2, x0, x1):
+    """Threefry-2x32 with 20 rounds, bit-identical to `jax.extend.random.threefry_2x32` but written
+    as plain unrolled uint32 ops: XLA:CPU lowers jax's primitive to a rolled while loop, which
+    costs ~100 us per call on small arrays and cannot fuse with its consumers."""
+    ks = (k1, k2, k1 ^ k2 ^ np.uint32(0x1BD11BDA))
+
+    def rounds(x0, x1, rotations):
+        for r in rotations:
+            x0 = x0 + x1
+            x1 = (x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r))
+            x1 = x0 ^ x1
+        return x0, x1
+
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        x0, x1 = rounds(x0, x1, _THREEFRY_ROTATIONS[i % 2])
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x0, x1
+
+
+def _raw_threefry_key(key):
+    """(k1, k2) uint32 scalars of a threefry key (raw uint32[2] or typed), else None."""
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if key.dtype != jax.random.key(0).dtype:  # not threefry: use the generic path
-            return jax.random.bits(key, shape)
+        if key.dtype != jax.random.key(0).dtype:
+            return None
         key = jax.random.key_data(key)
     if key.shape != (2,) or key.dtype != jnp.uint32:
-        return jax.random.bits(key, shape)
-    return threefry_2x32(key, jnp.arange(size, dtype=jnp.uint32)).reshape(shape)
+        return None
+    return key[0], key[1]
+
+
+def random_words(key, num, shape):
+    """`num` independent uint32 arrays of `shape` (a Python list, never stacked).
+
+    Word pair p holds threefry(key, (c, p)) for the flat element counter c, i.e. the Threefry-2x32
+    hash jax itself uses, applied to distinct counters. Returning separate arrays matters on
+    XLA:CPU: a concatenate or stack in a fusion stops it from vectorising, which cost more than
+    the hashing itself. Keys other than threefry fall back to `jax.random.bits`.
+    """
+    k = _raw_threefry_key(key)
+    if k is None:
+        bits = jax.random.bits(key, (num,) + tuple(shape))
+        return [bits[i] for i in range(num)]
+    c = jnp.arange(int(np.prod(shape)), dtype=jnp.uint32).reshape(shape)
+    words = []
+    for p in range((num + 1) // 2):
+        y0, y1 = _threefry2x32_unrolled(k[0], k[1], c, jnp.full(shape, p, jnp.uint32))
+        words += [y0, y1]
+    return words[:num]
 
 
 def _uniform_open(bits, dtype):
@@ -252,32 +300,41 @@ def _marsaglia_tsang_block(key, shape_prop, num_proposals):
     dtype = shape_prop.dtype
     k = num_proposals
     m = (k + 1) // 2  # Box-Muller pairs
-    bits = _random_bits(key, (2 * m + k,) + shape_prop.shape)
+    words = random_words(key, 2 * m + k, shape_prop.shape)
     # Box-Muller (exact; ~10x cheaper than erfinv on XLA:CPU); |x| <= 5.9 with 24-bit uniforms.
-    radius = jnp.exp(0.5 * jnp.log(-2.0 * jnp.log(_uniform_open(bits[:m], dtype))))  # sqrt, see below
-    angle = np.asarray(2.0 * np.pi, dtype) * _uniform_open(bits[m : 2 * m], dtype)
-    x = jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])[:k]
-    log_u = jnp.log(_uniform_open(bits[2 * m :], dtype))
+    # sqrt/rsqrt are written as exp(0.5 log .): they too stop XLA:CPU from vectorising a fusion.
+    xs = []
+    for i in range(m):
+        radius = jnp.exp(0.5 * jnp.log(-2.0 * jnp.log(_uniform_open(words[i], dtype))))
+        angle = np.asarray(2.0 * np.pi, dtype) * _uniform_open(words[m + i], dtype)
+        xs += [radius * jnp.cos(angle), radius * jnp.sin(angle)]
     d = shape_prop - 1.0 / 3.0
     log_d = jnp.log(d)
-    c = jnp.exp(-0.5 * (np.log(9.0) + log_d))  # 1/sqrt(9d); sqrt/rsqrt de-vectorise XLA:CPU fusions
-    t = 1.0 + c * x
-    valid = t > 0.0
-    log_v = 3.0 * jnp.log(jnp.where(valid, t, 1.0))
-    log_accept = 0.5 * x * x + d - d * (t * t * t) + d * log_v  # log A(x) <= 0
-    accept = valid & (log_u < log_accept)
-    log_z = log_d
-    log_boost_u = log_u[k - 1]
-    for i in reversed(range(k)):
-        log_z = jnp.where(accept[i], log_d + log_v[i], log_z)
-        log_boost_u = jnp.where(accept[i], log_u[i] - log_accept[i], log_boost_u)
-    return jnp.any(accept, axis=0), log_z, jnp.minimum(log_boost_u, 0.0)
+    c = jnp.exp(-0.5 * (np.log(9.0) + log_d))  # 1 / sqrt(9 d)
+    props = []
+    for i in range(k):
+        x = xs[i]
+        log_u = jnp.log(_uniform_open(words[2 * m + i], dtype))
+        t = 1.0 + c * x
+        valid = t > 0.0
+        log_v = 3.0 * jnp.log(jnp.where(valid, t, 1.0))
+        log_accept = 0.5 * x * x + d - d * (t * t * t) + d * log_v  # log A(x) <= 0
+        props.append((valid & (log_u < log_accept), log_d + log_v, log_u - log_accept))
+    log_z = log_d  # fallback if every proposal is rejected
+    log_boost_u = jnp.zeros_like(d)
+    accepted = jnp.zeros(d.shape, bool)
+    for ok, log_zi, log_ui in props:  # the first accepted proposal wins
+        take = ok & ~accepted
+        log_z = jnp.where(take, log_zi, log_z)
+        log_boost_u = jnp.where(take, log_ui, log_boost_u)
+        accepted = accepted | ok
+    return accepted, log_z, jnp.minimum(log_boost_u, 0.0)
 
 
 def _sample_log_gamma_raw(key, shape, num_proposals, num_retry_proposals=4):
     """(shape', log z', log U): z' ~ Gamma(shape'), shape' = shape + [shape < 1] >= 1, U ~ U(0, 1).
 
-    Stage 1 runs `num_proposals` proposals on every element. Stage 2 gathers up to
+    Stage 1 runs `num_proposals` proposals on every element. Stage 2 gathers (top_k) up to
     `16 + n // 64` elements that were still rejected (static size; at shape' >= 1 a proposal is
     rejected with probability <= 0.049, so stage 1 with 2 proposals leaves <= 0.24% of the
     elements) and gives them `num_retry_proposals` fresh proposals. The result is an exact
@@ -292,18 +349,15 @@ def _sample_log_gamma_raw(key, shape, num_proposals, num_retry_proposals=4):
     key1, key2 = jax.random.split(key)
     accepted, log_z, log_u = _marsaglia_tsang_block(key1, flat, num_proposals)
     if num_retry_proposals > 0:
-        # Compaction without scatters (slow on XLA:CPU): rank the rejected elements by a cumsum,
-        # find the element of each retry slot by binary search, merge back by a gather.
+        # Compaction by top_k (cumsum- and nonzero-based compaction are ~5x slower on XLA:CPU):
+        # the first `size` rejected elements get a retry slot; results go back by a small scatter.
         size = min(n, 16 + n // 64)
-        rejected = ~accepted
-        rank = jnp.cumsum(rejected.astype(jnp.int32))  # rank[i] = number of rejected among 0..i
-        slot_elem = jnp.searchsorted(rank, jnp.arange(1, size + 1, dtype=jnp.int32), side="left")
-        retry_shape = flat[jnp.minimum(slot_elem, n - 1)]
-        acc2, log_z2, log_u2 = _marsaglia_tsang_block(key2, retry_shape, num_retry_proposals)
-        slot = jnp.clip(rank - 1, 0, size - 1)
-        take = rejected & (rank <= size) & acc2[slot]
-        log_z = jnp.where(take, log_z2[slot], log_z)
-        log_u = jnp.where(take, log_u2[slot], log_u)
+        score = jnp.where(accepted, 0.0, (n - jnp.arange(n)).astype(jnp.float32))
+        top, idx = jax.lax.top_k(score, size)
+        acc2, log_z2, log_u2 = _marsaglia_tsang_block(key2, flat[idx], num_retry_proposals)
+        target = jnp.where((top > 0) & acc2, idx, n)  # index n is dropped
+        log_z = log_z.at[target].set(log_z2, mode="drop")
+        log_u = log_u.at[target].set(log_u2, mode="drop")
     return shape_prop, log_z.reshape(shape.shape), log_u.reshape(shape.shape)
 
 
@@ -323,8 +377,8 @@ def sample_log_gamma(key, shape, num_proposals=DEFAULT_NUM_PROPOSALS):
 def sample_beta_logit(key, alpha, beta, num_proposals=DEFAULT_NUM_PROPOSALS):
     """logit(x) = log G1 - log G2 of a Beta(alpha, beta) draw (same shape as alpha, beta)."""
     alpha, beta = jnp.broadcast_arrays(alpha, beta)
-    log_g = sample_log_gamma(key, jnp.stack([alpha, beta]), num_proposals)
-    return log_g[0] - log_g[1]
+    key_a, key_b = jax.random.split(key)  # two calls rather than a stack (see `random_words`)
+    return sample_log_gamma(key_a, alpha, num_proposals) - sample_log_gamma(key_b, beta, num_proposals)
 
 
 def sample_beta(key, alpha, beta, num_proposals=DEFAULT_NUM_PROPOSALS):
@@ -332,8 +386,13 @@ def sample_beta(key, alpha, beta, num_proposals=DEFAULT_NUM_PROPOSALS):
     return jax.nn.sigmoid(sample_beta_logit(key, alpha, beta, num_proposals))
 
 
+@jax.custom_jvp
 def _clip_straight_through(x, lo, hi):
-    return x + jax.lax.stop_gradient(jnp.clip(x, lo, hi) - x)
+    """clip(x, lo, hi) exactly in value, with the gradient of the unclipped x."""
+    return jnp.clip(x, lo, hi)
+
+
+_clip_straight_through.defjvps(lambda g, ans, x, lo, hi: g, None, None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -483,17 +542,25 @@ def beta_from_actor_output(
 ):
     """Paper head: (alpha, beta) = param_scale * clip(sigmoid(raw), param_min, 1).
 
-    raw[..., :d] parameterise alpha and raw[..., d:] parameterise beta (d = action size), so
-    alpha_i, beta_i lie in [1e-4, 10] with the defaults.
+    `raw` is the actor's 2d outputs, either one array (..., 2d) or the pair (first, second) that
+    `networks.Actor` returns: raw[..., :d] (first) parameterise alpha and raw[..., d:] (second)
+    parameterise beta (d = action size), so alpha_i, beta_i lie in [1e-4, 10] with the defaults.
     """
-    params = param_scale * jnp.clip(jax.nn.sigmoid(raw), param_min, 1.0)
-    alpha, beta = jnp.split(params, 2, axis=-1)
-    return Beta(alpha, beta, eps=eps, sampler=sampler, num_proposals=num_proposals)
+    first, second = _halves(raw)
+    head = lambda r: param_scale * jnp.clip(jax.nn.sigmoid(r), param_min, 1.0)
+    return Beta(head(first), head(second), eps=eps, sampler=sampler, num_proposals=num_proposals)
+
+
+def _halves(raw):
+    if isinstance(raw, (tuple, list)):
+        return raw
+    return jnp.split(raw, 2, axis=-1)
 
 
 def tanh_gaussian_from_actor_output(raw, *, min_std=1e-3, eps=SAMPLE_EPS):
-    """raw[..., :d] is the pre-tanh mean, raw[..., d:] the scale via softplus(.) + min_std."""
-    loc, scale_raw = jnp.split(raw, 2, axis=-1)
+    """raw[..., :d] (first) is the pre-tanh mean, raw[..., d:] (second) the scale via
+    softplus(.) + min_std; `raw` is one array or the (first, second) pair."""
+    loc, scale_raw = _halves(raw)
     return TanhGaussianUnit(loc, jax.nn.softplus(scale_raw) + min_std, eps=eps)
 
 

@@ -1,8 +1,8 @@
 """Actor and twin-critic MLPs (flax linen), paper Sec. "Setup".
 
-Actor: obs (112) -> 80 -> 80 -> 2 * action_size (28), tanh hidden layers, linear output; the policy
-head (`distributions.beta_from_actor_output`) turns the 28 outputs into (alpha, beta): outputs
-[:14] -> alpha, [14:] -> beta. Critic: two independent Q-networks (obs, 2u - 1) (112 + 14) -> 80 ->
+Actor: obs (112) -> 80 -> 80 -> 2 * action_size (28), tanh hidden layers, linear output held as two
+14-unit heads; the policy head (`distributions.beta_from_actor_output`) turns the 28 outputs into
+(alpha, beta): outputs [:14] (`head_first`) -> alpha, [14:] (`head_second`) -> beta. Critic: two independent Q-networks (obs, 2u - 1) (112 + 14) -> 80 ->
 80 -> 1, held as one vmapped module whose parameters carry a leading axis of size `num_critics`.
 """
 
@@ -27,14 +27,24 @@ class MLP(nn.Module):
 
 
 class Actor(nn.Module):
-    """Raw actor outputs, shape (..., 2 * action_size); see the module docstring for the split."""
+    """Raw actor outputs as a pair (first, second), each (..., action_size).
+
+    The paper's 80 -> 28 output layer is held as two Dense(80 -> 14) heads, `head_first` (outputs
+    0..13: alpha, or the Gaussian's pre-tanh mean) and `head_second` (outputs 14..27: beta, or
+    the Gaussian's scale) - the same function and parameter count as one 28-unit layer, but the
+    backward pass never concatenates the two halves' gradients (a concatenate in an XLA:CPU fusion
+    stops it from vectorising the Beta gradient math fused into it, ~0.2 ms per update).
+    """
 
     hidden_sizes: Sequence[int]
     action_size: int
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden_sizes, 2 * self.action_size)(obs)
+        x = obs
+        for size in self.hidden_sizes:
+            x = nn.tanh(nn.Dense(size)(x))
+        return nn.Dense(self.action_size, name="head_first")(x), nn.Dense(self.action_size, name="head_second")(x)
 
 
 class TwinCritic(nn.Module):

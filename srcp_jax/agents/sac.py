@@ -73,7 +73,7 @@ class SACConfig:
     # Policy.
     policy: str = "beta"  # "beta" | "tanh_gaussian" (ablation / benchmark)
     beta_sampler: str = "implicit"  # "implicit" (fast) | "jax" (jax.random.beta pathwise; slow)
-    beta_num_proposals: int = distributions.DEFAULT_NUM_PROPOSALS
+    beta_num_proposals: int = distributions.DEFAULT_NUM_PROPOSALS  # stage-1 Marsaglia-Tsang proposals
     beta_param_min: float = 1e-5  # sigmoid output clipped to [beta_param_min, 1] ...
     beta_param_scale: float = 10.0  # ... then scaled: alpha, beta in [1e-4, 10]
     sample_eps: float = distributions.SAMPLE_EPS  # actions clipped to [eps, 1 - eps]
