@@ -56,6 +56,21 @@ def load_set(spec: str, n, cache_dir: str):
         raise SystemExit(f"error: cannot load trajectory set {spec}: {e}") from None
 
 
+def load_corrector(path: str, seed_index: int):
+    """A factory of per-episode ReferenceCorrectors from a checkpoint (MDP config checked)."""
+    from srcp_jax import mdp as mdp_lib
+    from srcp_jax import policy as policy_lib
+    from srcp_jax.training import checkpoint as ckpt
+
+    try:
+        restored = ckpt.restore(path)
+        agent = restored.agent_for_seed(seed_index)
+        ckpt.check_mdp(restored.mdp_cfg, mdp_lib.MDPConfig(), restored.path)
+    except (OSError, ValueError, RuntimeError, IndexError, KeyError) as e:
+        raise SystemExit(f"error: cannot load policy checkpoint {path}: {e}") from None
+    return lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, restored.mdp_cfg, deterministic=True)
+
+
 def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "baseline") -> None:
     import matplotlib
 
@@ -97,6 +112,9 @@ def main(argv=None):
     ap.add_argument("--cache-dir", default="data/trajectories")
     ap.add_argument("--plot-index", type=int, default=0, help="trajectory to plot (Fig. 3)")
     ap.add_argument("--json-name", default="baseline_eval.json")
+    ap.add_argument("--policy", default=None,
+                    help="checkpoint directory of a trained agent: evaluate baseline + SRCP (policy mode)")
+    ap.add_argument("--policy-seed-index", type=int, default=0, help="which seed of a multi-seed checkpoint")
     args = ap.parse_args(argv)
 
     trajs = load_set(args.trajectories, args.n, args.cache_dir)
@@ -105,6 +123,10 @@ def main(argv=None):
         ap.error(f"--plot-index {args.plot_index} outside 0..{n - 1}")
     cfg = ctl.ControllerConfig(kind=args.controller)
     os.makedirs(args.out, exist_ok=True)
+    corrector_factory, label = None, args.controller
+    if args.policy:
+        corrector_factory = load_corrector(args.policy, args.policy_seed_index)
+        label = args.controller + "+SRCP"
     entries, cols = [], {}
     for payload in args.payload:
         t0 = time.time()
@@ -117,17 +139,18 @@ def main(argv=None):
             bar, prog = None, None
         summ, per, logs = ev.evaluate_set(
             lambda: rr.RealRobot(hidden_seed=args.hidden_seed, payload_kg=payload, controller=cfg),
-            trajs, n=n,
+            trajs, n=n, corrector_factory=corrector_factory,
             keep_logs=args.plot_index + 1, progress=prog)
         if bar:
             bar.close()
         wall = time.time() - t0
-        summ.update({"payload_kg": payload, "hidden_seed": args.hidden_seed, "controller": args.controller,
+        summ.update({"payload_kg": payload, "hidden_seed": args.hidden_seed, "controller": label,
+                     "policy_checkpoint": args.policy,
                      "trajectory_set": args.trajectories, "wallclock_s": wall})
         entries.append(summ)
-        cols[f"{args.controller} {payload:g} kg"] = summ
-        fig = os.path.join(args.out, f"fig3_{args.controller}_payload{payload:g}.png")
-        plot_fig3(logs[args.plot_index], fig, label=args.controller)
+        cols[f"{label} {payload:g} kg"] = summ
+        fig = os.path.join(args.out, f"fig3_{label.replace('+', '_')}_payload{payload:g}.png")
+        plot_fig3(logs[args.plot_index], fig, label=label)
     config = {"controller": cfg.to_dict(), "trajectory_set": args.trajectories, "n": n,
               "trajectory_metadata": {k: v for k, v in trajs.metadata.items() if k in ("seed", "version", "n")}}
     out = {"entries": entries, **provenance.provenance(config, {"hidden_seed": args.hidden_seed,

@@ -1,0 +1,54 @@
+"""Record real-robot transitions for the neural coarse simulator (paper: 200 trajectories) on
+TRAINING references (the 'train' standard set; never the test set), with bounded, filtered random
+corrections through the MDP's action path (srcp_jax.dynamics_data).
+
+    python experiments/record_dynamics_data.py --n 200 --hidden-seed 0 --payload 0 \
+        --correction-scale 1.0 --out data/dynamics/real_h0_p0.npz
+
+Interrupted runs resume from <out>.parts/ (same settings); at most the trajectory in flight is lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from srcp_jax import dynamics_data as dd  # noqa: E402
+from srcp_jax import real_robot as rr  # noqa: E402
+from srcp_jax import trajectories as tr  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=dd.DEFAULT_N)
+    ap.add_argument("--hidden-seed", type=int, default=0)
+    ap.add_argument("--payload", type=float, default=0.0, help="kg at the hand")
+    ap.add_argument("--correction-scale", type=float, default=1.0, help="0: pure baseline, 1: full action range")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random correction process")
+    ap.add_argument("--tau-range", type=float, nargs=2, default=(0.1, 2.0), metavar=("LO", "HI"))
+    ap.add_argument("--run", type=int, default=0, help="which 'train' standard set")
+    ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--out", default="data/dynamics/real_h0_p0.npz")
+    args = ap.parse_args(argv)
+    trajs = tr.standard_set("train", n=args.n, cache_dir=args.cache_dir, run=args.run)
+    info = {"class": "RealRobot", "hidden_seed": args.hidden_seed, "payload_kg": args.payload}
+    t0 = time.perf_counter()
+
+    def progress(i, n):
+        if i % 10 == 0 or i == n:
+            print(f"  {i}/{n} trajectories ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    ds = dd.record(lambda: rr.RealRobot(hidden_seed=args.hidden_seed, payload_kg=args.payload), trajs, args.n,
+                   args.correction_scale, args.seed, out=args.out, tau_range=tuple(args.tau_range),
+                   robot_info=info, progress=progress)
+    n_tr = int((ds.extras["n_reached"] - 1).sum())
+    print(f"wrote {args.out}: {len(ds)} trajectories, {n_tr} transitions, "
+          f"{int(ds.extras['aborted'].sum())} aborted, {time.perf_counter() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

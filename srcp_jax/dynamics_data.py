@@ -1,0 +1,238 @@
+"""Real-robot transition data for the coarse simulator (paper, "Informed Initialization": a forward
+model fitted to 200 trajectories executed on the real robot).
+
+`record(robot_factory, trajs, n, correction_scale, seed)` executes the first n references of a
+`TrajectorySet` on the robot through `evaluation.run_reference`. The commanded point is the
+baseline reference corrected by a random, smooth action pushed through the ONE action path,
+`mdp.apply_action` (scale -> 4 Hz filter -> corrected, clipped reference), so the data covers the
+commands a policy will send:
+
+    z(t+1) = ρ z(t) + sqrt(1 - ρ²) ε,  ε ~ N(0, I_14),  ρ = exp(-dt/τ)   (discretised OU, z ~ N(0, 1))
+    u(t)   = 0.5 + 0.5 · s_i · tanh(z(t))                               in [0, 1]^14
+
+with a per-trajectory amplitude s_i ~ U(0, correction_scale) and correlation time τ_i log-uniform
+in `tau_range` (so the set mixes near-baseline trajectories with strongly corrected ones, and
+slowly varying offsets with faster wiggles). correction_scale = 0 gives u = 0.5, i.e. zero
+correction: exactly the baseline. correction_scale must be in [0, 1] (1: the whole action range).
+
+The dataset is a `TrajectorySet` (the reference in q/qd/qdd, waypoints etc. as given) with extras
+per trajectory (padding past n_reached repeats the last valid row, so every array is finite):
+  q_obs, qd_obs (N, T, 7)  encoder readings, row 0 after reset
+  q_cmd, qd_cmd (N, T, 7)  commanded corrected reference, row 0 = reference start
+  u (N, T, 14)             raw action in [0, 1] used for point t+1 (row T-1 unused: 0.5)
+  n_reached (N,)           points reached (length unless aborted); aborted (N,) bool
+  amplitude, tau (N,)      the per-trajectory correction process parameters
+metadata['dynamics_data'] holds the version, the correction settings, the user's seed arguments
+and the robot description the caller passes (nothing read from the robot's hidden parameters).
+
+Incremental saving: every finished trajectory is written atomically to `<out>.parts/NNNNNN.npz`;
+`record(..., out=path)` resumes from those parts (same settings required) and, when done, writes
+the assembled set atomically to `out` and removes the parts. An interruption loses at most the
+trajectory in flight.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srcp_jax import evaluation as ev
+from srcp_jax import mdp
+from srcp_jax import trajectories as tr
+
+VERSION = "srcp-dyn-data-1"
+DEFAULT_N = 200  # the paper's 200 real-robot trajectories
+EXTRA_KEYS = ("q_obs", "qd_obs", "q_cmd", "qd_cmd", "u", "n_reached", "aborted", "amplitude", "tau")
+
+
+class DynamicsDataError(ValueError):
+    """A dynamics data file (or its parts) is unusable; the message names the problem."""
+
+
+class OUCorrector:
+    """The random corrector of one trajectory (module docstring); `corrector(t, reading, q_ref, qd_ref)`
+    as `evaluation.run_reference` expects. Records the raw actions in `self.u`."""
+
+    def __init__(self, cfg: mdp.MDPConfig, apply_fn, T: int, amplitude: float, tau: float, rng: np.random.Generator,
+                 q_ref0, qd_ref0):
+        self.cfg, self.apply_fn, self.amp = cfg, apply_fn, float(amplitude)
+        self.rho = math.exp(-cfg.dt / tau)
+        self.rng = rng
+        self.z = rng.standard_normal(mdp.ACTION_SIZE)
+        self.carry = mdp.carry_init(cfg, jnp.asarray(q_ref0, jnp.float32), jnp.asarray(qd_ref0, jnp.float32))
+        self.u = np.full((T, mdp.ACTION_SIZE), 0.5)
+
+    def __call__(self, t, reading, q_ref, qd_ref):
+        del reading
+        u = 0.5 + 0.5 * self.amp * np.tanh(self.z)
+        self.z = self.rho * self.z + math.sqrt(1.0 - self.rho ** 2) * self.rng.standard_normal(mdp.ACTION_SIZE)
+        self.u[t] = u
+        self.carry, q_f, qd_f = self.apply_fn(self.carry, jnp.asarray(u, jnp.float32),
+                                              jnp.asarray(q_ref[t + 1], jnp.float32),
+                                              jnp.asarray(qd_ref[t + 1], jnp.float32))
+        return np.asarray(q_f, np.float64), np.asarray(qd_f, np.float64)
+
+
+def _apply_fn(cfg: mdp.MDPConfig):
+    @jax.jit
+    def f(carry, u, q_r, qd_r):
+        carry, q_f, qd_f, _, _ = mdp.apply_action(cfg, carry, u, q_r, qd_r)
+        return carry, q_f, qd_f
+
+    return f
+
+
+def _pad_last(a: np.ndarray, n: int) -> np.ndarray:
+    a = a.copy()
+    if 0 < n < a.shape[0]:
+        a[n:] = a[n - 1]
+    return a
+
+
+def _settings(n, correction_scale, seed, tau_range, mdp_cfg, robot_info) -> dict:
+    return {"version": VERSION, "n": int(n), "correction_scale": float(correction_scale), "seed": int(seed),
+            "tau_range_s": [float(tau_range[0]), float(tau_range[1])],
+            "process": "u = 0.5 + 0.5 s tanh(z), z discretised OU (unit variance), s ~ U(0, correction_scale), "
+                       "tau log-uniform in tau_range_s; then mdp.apply_action",
+            "mdp_config_hash": mdp_cfg.config_hash(), "robot": dict(robot_info or {})}
+
+
+def record_one(robot, trajs: tr.TrajectorySet, i: int, correction_scale: float, seed: int,
+               tau_range=(0.1, 2.0), mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(), apply_fn=None) -> dict:
+    """Run trajectory i of `trajs`; returns the per-trajectory arrays (EXTRA_KEYS) padded to T_max.
+    The random process of trajectory i depends only on (seed, i)."""
+    if not 0.0 <= correction_scale <= 1.0:
+        raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
+    T_max, L = trajs.t_max, int(trajs.lengths[i])
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(i), 0xD7A]))
+    amp = rng.uniform(0.0, correction_scale)
+    lo, hi = np.log(tau_range[0]), np.log(tau_range[1])
+    tau = float(np.exp(rng.uniform(lo, hi)))
+    q_ref, qd_ref = trajs.q[i, :L], trajs.qd[i, :L]
+    corr = None
+    if correction_scale > 0.0:
+        corr = OUCorrector(mdp_cfg, apply_fn or _apply_fn(mdp_cfg), L, amp, tau, rng, q_ref[0], qd_ref[0])
+    log = ev.run_reference(robot, q_ref, qd_ref, corr)
+    n = int(log.n_reached)
+    out = {}
+    for k in ("q_obs", "qd_obs", "q_cmd", "qd_cmd"):
+        a = np.zeros((T_max, 7))
+        a[:L] = getattr(log, k)
+        a[L:] = a[L - 1]
+        out[k] = _pad_last(a, n)
+    u = np.full((T_max, mdp.ACTION_SIZE), 0.5)
+    if corr is not None:
+        u[:L] = corr.u
+    out["u"] = u
+    out.update(n_reached=np.int64(n), aborted=np.bool_(log.aborted), amplitude=np.float64(amp if corr else 0.0),
+               tau=np.float64(tau))
+    return out
+
+
+def _write_part(path: Path, arrays: dict, settings_json: str):
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, settings_json=np.array(settings_json), **arrays)
+    os.replace(tmp, path)
+
+
+def _read_part(path: Path, settings_json: str) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as e:
+        raise DynamicsDataError(f"{path}: unreadable part file ({type(e).__name__}: {e}); delete it to re-record") from e
+    if str(d.pop("settings_json", "")) != settings_json:
+        raise DynamicsDataError(f"{path}: recorded with different settings than this call; use another --out "
+                                f"or delete {path.parent}")
+    missing = [k for k in EXTRA_KEYS if k not in d]
+    if missing:
+        raise DynamicsDataError(f"{path}: missing arrays {missing}")
+    return d
+
+
+def record(robot_factory: Callable[[], object], trajs: tr.TrajectorySet, n: int = DEFAULT_N,
+           correction_scale: float = 1.0, seed: int = 0, *, out=None, tau_range=(0.1, 2.0),
+           mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(), robot_info: Optional[dict] = None,
+           progress: Optional[Callable[[int, int], None]] = None) -> tr.TrajectorySet:
+    """Record n trajectories (module docstring). robot_factory() builds the robot once; robot_info
+    (e.g. {'hidden_seed': 0, 'payload_kg': 0.0}: the arguments the user gave) goes to the metadata.
+    With `out`, finished trajectories are saved as parts and the assembled set is saved to `out`."""
+    if n < 1 or n > len(trajs):
+        raise ValueError(f"n must be in [1, {len(trajs)}] (the trajectory set's size), got {n}")
+    if not 0.0 <= correction_scale <= 1.0:
+        raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
+    if not 0.0 < tau_range[0] <= tau_range[1]:
+        raise ValueError(f"tau_range must be 0 < lo <= hi, got {tau_range}")
+    settings = _settings(n, correction_scale, seed, tau_range, mdp_cfg, robot_info)
+    settings_json = json.dumps(settings, sort_keys=True)
+    parts_dir = None
+    if out is not None:
+        out = Path(out)
+        if out.suffix != ".npz":
+            out = out.with_suffix(".npz")
+        parts_dir = out.with_name(out.name + ".parts")
+        parts_dir.mkdir(parents=True, exist_ok=True)
+    robot = robot_factory()
+    apply_fn = _apply_fn(mdp_cfg)
+    rows = []
+    for i in range(n):
+        part = parts_dir / f"{i:06d}.npz" if parts_dir is not None else None
+        if part is not None and part.is_file():
+            rows.append(_read_part(part, settings_json))
+        else:
+            row = record_one(robot, trajs, i, correction_scale, seed, tau_range, mdp_cfg, apply_fn)
+            if part is not None:
+                _write_part(part, row, settings_json)
+            rows.append(row)
+        if progress:
+            progress(i + 1, n)
+    ds = trajs.subset(np.arange(n))
+    T = ds.t_max
+    ds.extras = dict(ds.extras)
+    for k in EXTRA_KEYS:
+        ds.extras[k] = np.stack([np.asarray(r[k])[:T] if np.ndim(r[k]) else r[k] for r in rows])
+    ds.metadata["dynamics_data"] = dict(settings, n_aborted=int(ds.extras["aborted"].sum()),
+                                        source_trajectories=trajs.metadata.get("standard_set", {}))
+    if out is not None:
+        ds.save(out)
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    return ds
+
+
+def load(path) -> tr.TrajectorySet:
+    """Load a dataset written by `record`; DynamicsDataError names what is wrong."""
+    ds = tr.load(path)
+    meta = ds.metadata.get("dynamics_data")
+    if not meta:
+        raise DynamicsDataError(f"{path}: a trajectory set without dynamics data (no metadata['dynamics_data'])")
+    if meta.get("version") != VERSION:
+        raise DynamicsDataError(f"{path}: dynamics data version {meta.get('version')!r}, this code reads {VERSION!r}")
+    missing = [k for k in EXTRA_KEYS if k not in ds.extras]
+    if missing:
+        raise DynamicsDataError(f"{path}: missing extras {missing}")
+    return ds
+
+
+def transitions(ds: tr.TrajectorySet, indices=None) -> tuple[np.ndarray, np.ndarray]:
+    """One-step pairs from trajectories `indices` (default all): X (M, 28) = [q_o(t), q̇_o(t),
+    q_f(t+1), q̇_f(t+1)], Y (M, 14) = [q_o(t+1), q̇_o(t+1)], t = 0 .. n_reached - 2."""
+    idx = np.arange(len(ds)) if indices is None else np.asarray(indices)
+    X, Y = [], []
+    e = ds.extras
+    for i in idx:
+        n = int(e["n_reached"][i])
+        if n < 2:
+            continue
+        p_o = np.concatenate([e["q_obs"][i, :n], e["qd_obs"][i, :n]], -1)
+        p_f = np.concatenate([e["q_cmd"][i, 1:n], e["qd_cmd"][i, 1:n]], -1)
+        X.append(np.concatenate([p_o[:-1], p_f], -1))
+        Y.append(p_o[1:])
+    return np.concatenate(X).astype(np.float32), np.concatenate(Y).astype(np.float32)

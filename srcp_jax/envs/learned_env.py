@@ -1,0 +1,161 @@
+"""The learned-dynamics env: the paper's MDP on the neural coarse simulator (`srcp_jax.coarse_sim`).
+
+Same interface and MDP as `MJXEnv` / `ToyEnv` (`obs_size`, `action_size`, `mdp_cfg`, `num_traj`,
+`bank_len`, `reset(rng, traj=None)`, `step(state, u)`, `step_autoreset(state, u)`; the EnvState
+fields of `ToyEnvState` minus the toy's `offset`), so `srcp_jax.training.pretrain` runs on it
+unchanged. Per step, exactly as `MJXEnv.step`: `mdp.apply_action` (scale -> 4 Hz filter ->
+corrected, clipped reference) gives the commanded point p_f(t+1); the model predicts
+p_o(t+1) = f(p_o(t), p_f(t+1)); `mdp.reward` against the UNCORRECTED reference; safety abort on
+the path tolerance |q_pred - q_f| > 0.35 rad, the joint limits (+ margin) or a non-finite
+prediction (`terminal`); `truncated` when point L-1 is reached; history push; `mdp.make_obs`.
+Every reset draws a fresh trajectory index from the on-device bank.
+
+The model's state is the observation itself (no hidden physics state), so `q`, `qd` hold the
+predicted reading. Reset: start at [q_r(0), 0] and roll the model `settle_steps` steps with the
+command held at [q_r(0), 0] (the real robot's reset settles 0.3 s = 6 steps under the controller),
+so episodes start at the model's settled pose. Optional Gaussian observation noise (encoder-like)
+is added to what the policy sees, not to the model's state.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srcp_jax import baxter_facts as bf
+from srcp_jax import coarse_sim as cs
+from srcp_jax import mdp
+
+ABORT_NONE, ABORT_PATH, ABORT_LIMIT, ABORT_NONFINITE = 0, 1, 2, 3  # same codes as the MJX env
+
+
+@flax.struct.dataclass
+class LearnedEnvState:
+    q: jnp.ndarray  # (7,) model state: predicted joint positions
+    qd: jnp.ndarray  # (7,) predicted joint velocities
+    carry: mdp.ControlCarry
+    hist: mdp.History
+    traj: jnp.ndarray  # () int32 index into the bank
+    t: jnp.ndarray  # () int32
+    obs: jnp.ndarray  # (112,)
+    reward: jnp.ndarray
+    terminal: jnp.ndarray  # safety abort
+    truncated: jnp.ndarray  # trajectory end
+    metrics: dict
+    rng: jnp.ndarray
+
+
+class LearnedEnv:
+    """Static things only: the fitted model, configs and the trajectory bank on device."""
+
+    obs_size = mdp.OBS_SIZE
+    action_size = mdp.ACTION_SIZE
+
+    def __init__(self, model: cs.CoarseSim, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
+                 mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(), path_tolerance: float = 0.35,
+                 limit_margin: float = 0.02, settle_steps: int = 6, obs_noise_q: float = 0.0,
+                 obs_noise_qd: float = 0.0):
+        bank_q = np.asarray(bank_q, np.float32)
+        if bank_q.ndim != 3 or bank_q.shape[-1] != 7 or bank_qd is None or np.shape(bank_qd) != bank_q.shape:
+            raise ValueError(f"trajectory bank must be (N, T, 7) positions and velocities, got {bank_q.shape}")
+        bank_len = np.asarray(bank_len, np.int32)
+        if bank_len.shape != (bank_q.shape[0],) or bank_len.min() < 3 or bank_len.max() > bank_q.shape[1]:
+            raise ValueError("bank_len must be (N,) with 3 <= length <= T_max")
+        if settle_steps < 0:
+            raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
+        self.model, self.mdp_cfg = model, mdp_cfg
+        self.path_tolerance, self.limit_margin = float(path_tolerance), float(limit_margin)
+        self.settle_steps = int(settle_steps)
+        self.obs_noise_q, self.obs_noise_qd = float(obs_noise_q), float(obs_noise_qd)
+        self.bank_q = jnp.asarray(bank_q)
+        self.bank_qd = jnp.asarray(np.asarray(bank_qd, np.float32))
+        self.bank_len = jnp.asarray(bank_len)
+        self.num_traj = int(bank_q.shape[0])
+
+    @classmethod
+    def from_trajectory_set(cls, model: cs.CoarseSim, ts, **kw) -> "LearnedEnv":
+        return cls(model, ts.q, ts.qd, ts.lengths, **kw)
+
+    @classmethod
+    def from_checkpoint(cls, path, ts, **kw) -> "LearnedEnv":
+        return cls.from_trajectory_set(cs.load(path), ts, **kw)
+
+    # ------------------------------------------------------------------ helpers
+    def _ref(self, traj, t):
+        return mdp.reference_window(self.bank_q[traj], self.bank_qd[traj], self.bank_len[traj], t)
+
+    def _encoders(self, rng, q, qd):
+        if self.obs_noise_q == 0.0 and self.obs_noise_qd == 0.0:
+            return q, qd
+        k1, k2 = jax.random.split(rng)
+        return (q + self.obs_noise_q * jax.random.normal(k1, (7,)),
+                qd + self.obs_noise_qd * jax.random.normal(k2, (7,)))
+
+    # ------------------------------------------------------------------ API
+    def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> LearnedEnvState:
+        rng, k_traj, k_obs = jax.random.split(rng, 3)
+        if traj is None:
+            traj = jax.random.randint(k_traj, (), 0, self.num_traj)
+        traj = jnp.asarray(traj, jnp.int32)
+        p_r0, p_r1, p_r2 = self._ref(traj, 0)
+        hold = jnp.concatenate([p_r0[:7], jnp.zeros(7, jnp.float32)])
+        p = jax.lax.fori_loop(0, self.settle_steps, lambda _, p: self.model.predict(p, hold), hold)
+        p = jnp.where(jnp.all(jnp.isfinite(p)), p, hold)
+        q, qd = p[:7], p[7:]
+        qo, qdo = self._encoders(k_obs, q, qd)
+        hist = mdp.history_init(jnp.concatenate([qo, qdo]))
+        carry = mdp.carry_init(self.mdp_cfg, p_r0[:7], p_r0[7:])
+        obs = mdp.make_obs(self.mdp_cfg, hist, p_r0, p_r1, p_r2)
+        z7 = jnp.zeros(7, jnp.float32)
+        metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
+                   "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+        return LearnedEnvState(q=q, qd=qd, carry=carry, hist=hist, traj=traj, t=jnp.int32(0), obs=obs,
+                               reward=jnp.float32(0.0), terminal=jnp.bool_(False), truncated=jnp.bool_(False),
+                               metrics=metrics, rng=rng)
+
+    def step(self, state: LearnedEnvState, u: jnp.ndarray) -> LearnedEnvState:
+        cfg = self.mdp_cfg
+        rng, k_obs = jax.random.split(state.rng)
+        t = state.t
+        _, p_r1, _ = self._ref(state.traj, t)
+        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:])
+        p_next = self.model.predict(jnp.concatenate([state.q, state.qd]), jnp.concatenate([q_f, qd_f]))
+        q_true, qd_true = p_next[:7], p_next[7:]
+        q, qd = self._encoders(k_obs, q_true, qd_true)
+        r, rm = mdp.reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
+        finite = jnp.all(jnp.isfinite(p_next))
+        path = jnp.any(jnp.abs(q_true - q_f) > self.path_tolerance)
+        lo, hi = jnp.asarray(bf.Q_LOWER, jnp.float32), jnp.asarray(bf.Q_UPPER, jnp.float32)
+        limit = jnp.any((q_true < lo - self.limit_margin) | (q_true > hi + self.limit_margin))
+        reason = jnp.where(~finite, ABORT_NONFINITE,
+                           jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, ABORT_NONE))).astype(jnp.int32)
+        terminal = reason > 0
+        t1 = t + 1
+        truncated = (t1 >= self.bank_len[state.traj] - 1) & ~terminal
+        q = jnp.where(finite, q, state.hist.p_o[2, :7])
+        qd = jnp.where(finite, qd, state.hist.p_o[2, 7:])
+        q_true = jnp.where(finite, q_true, state.q)
+        qd_true = jnp.where(finite, qd_true, state.qd)
+        r = jnp.where(finite, r, 0.0)
+        hist = mdp.history_push(state.hist, jnp.concatenate([q, qd]), a_applied)
+        obs = mdp.make_obs(cfg, hist, *self._ref(state.traj, t1))
+        clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
+        metrics = {"e_q": rm["e_q"], "e_v": rm["e_v"], "abs_err_q": rm["abs_err_q"], "abs_err_v": rm["abs_err_v"],
+                   "abort_reason": reason, "clipped": clipped}
+        return state.replace(q=q_true, qd=qd_true, carry=carry, hist=hist, t=t1, obs=obs,
+                             reward=r.astype(jnp.float32), terminal=terminal, truncated=truncated,
+                             metrics=metrics, rng=rng)
+
+    def step_autoreset(self, state: LearnedEnvState, u: jnp.ndarray):
+        """step, then reset (fresh trajectory) where the episode ended. Returns (transition_state,
+        next_state), exactly as `MJXEnv.step_autoreset`."""
+        nxt = self.step(state, u)
+        done = nxt.terminal | nxt.truncated
+        rng, k = jax.random.split(nxt.rng)
+        fresh = self.reset(k)
+        cont = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt.replace(rng=rng))
+        return nxt, cont
