@@ -1,0 +1,431 @@
+"""Vectorised SAC pretraining (srcp_jax.training.pretrain) with checkpoints, CSV/TensorBoard logs
+and a JSON summary.
+
+    # CPU smoke run on the toy env (seconds):
+    python experiments/pretrain.py --env toy --num-envs 16 --steps 20000 --eval-every 4000 \\
+        --override updates_per_iteration=16 --override batch_size=128 --override chunk_iterations=50 \\
+        --override learning_starts=1000 --override replay_capacity=50000 --out results/pretrain_toy_smoke
+    # GPU, MJX env, 10-minute commands (same command line again resumes from the checkpoint):
+    python experiments/pretrain.py --env mjx --seeds 2 --checkpoint-dir ckpt/mjx --resume --time-limit-s 540
+
+--env toy: the cheap pure-JAX stand-in (CPU tests and smoke runs only; srcp_jax/envs/toy_env.py).
+--env mjx: the MJX env; train bank = standard_set('train', n, run=--train-run), which is
+generate_trajectories(TrajectoryConfig(), n, seed=TRAIN_SEED_BASE + run); eval bank =
+standard_set('validation') (NEVER the test set).
+
+--override key=value sets a PretrainConfig or SACConfig field (prefix 'sac.' or 'pretrain.' to be
+explicit; batch_size, replay_capacity, learning_starts, lr_period_updates are PretrainConfig's,
+which override SACConfig's in pretraining). Values: ints, floats, true/false, none, and
+comma-separated tuples (e.g. sac.actor_hidden_sizes=128,128).
+
+--resume: continue from the latest checkpoint in --checkpoint-dir if there is one (configs from the
+checkpoint; only --steps, --eval-every and eval_* / chunk_iterations overrides may change), else
+start fresh. --time-limit-s: checkpoint and exit cleanly before this many seconds since start.
+
+Outputs in --out: metrics.csv (long format: wall_s, env_steps, seed, key, value), evals.jsonl
+(every evaluation, all invocations), tb/seed<k>/ (TensorBoard, if torch.utils.tensorboard or
+tensorboardX imports), summary.json (wallclock incl. compile, compile_s, final eval per seed,
+improvement_x per seed, learning curve, provenance).
+"""
+
+from __future__ import annotations
+
+import time
+
+_T_START = time.perf_counter()
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import sys  # noqa: E402
+import typing  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from srcp_jax import mdp  # noqa: E402
+from srcp_jax import provenance  # noqa: E402
+from srcp_jax.agents import SACConfig  # noqa: E402
+from srcp_jax.training import checkpoint as ckpt  # noqa: E402
+from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, train  # noqa: E402
+
+_SHARED = ("batch_size", "replay_capacity", "learning_starts", "lr_period_updates")  # PretrainConfig wins
+
+
+# ------------------------------------------------------------------------------------------------
+# --override parsing
+# ------------------------------------------------------------------------------------------------
+
+
+def _field_types(cls) -> dict[str, typing.Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _parse_value(raw: str, tp, key: str):
+    s = raw.strip()
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if s.lower() == "none" and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _parse_value(s, inner[0], key)
+    if tp is bool:
+        if s.lower() in ("true", "1", "yes"):
+            return True
+        if s.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError(f"--override {key}={raw}: expected true/false")
+    if tp is int:
+        try:
+            f = float(s)
+        except ValueError:
+            raise ValueError(f"--override {key}={raw}: expected an integer") from None
+        if not f.is_integer():
+            raise ValueError(f"--override {key}={raw}: expected an integer")
+        return int(f)
+    if tp is float:
+        try:
+            return float(s)
+        except ValueError:
+            raise ValueError(f"--override {key}={raw}: expected a number") from None
+    if tp is str:
+        return s
+    if origin is tuple:
+        elem = args[0] if args else float
+        return tuple(_parse_value(x, elem, key) for x in s.split(",") if x.strip())
+    raise ValueError(f"--override {key}: unsupported field type {tp}")
+
+
+def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[str]):
+    """Returns (sac_cfg, pcfg, {key: value}) with the overrides applied; ValueError on bad input."""
+    st, pt = _field_types(SACConfig), _field_types(PretrainConfig)
+    sac_kw, p_kw, applied = {}, {}, {}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--override expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        target = None
+        if key.startswith("sac."):
+            key, target = key[4:], "sac"
+            if key in _SHARED:
+                raise ValueError(f"--override sac.{key}: in pretraining {key} is PretrainConfig's (use {key}=...)")
+        elif key.startswith("pretrain."):
+            key, target = key[9:], "pretrain"
+        if target is None:
+            target = "pretrain" if key in pt else ("sac" if key in st else None)
+        types = pt if target == "pretrain" else st
+        if target is None or key not in types:
+            known = sorted(set(pt) | set(st))
+            raise ValueError(f"--override: unknown key {key!r}; known: {', '.join(known)}")
+        value = _parse_value(raw, types[key], key)
+        (p_kw if target == "pretrain" else sac_kw)[key] = value
+        applied[f"{target}.{key}"] = value
+    try:
+        sac_cfg = dataclasses.replace(sac_cfg, **sac_kw)
+        pcfg = dataclasses.replace(pcfg, **p_kw)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"--override: {e}") from None
+    return sac_cfg, pcfg, applied
+
+
+# ------------------------------------------------------------------------------------------------
+# Envs
+# ------------------------------------------------------------------------------------------------
+
+
+def build_envs(env_info: dict):
+    """(train env, eval env) from a JSON-able description (also stored in checkpoints)."""
+    kind = env_info["kind"]
+    mdp_cfg = mdp.MDPConfig.from_dict(env_info["mdp"]) if "mdp" in env_info else mdp.MDPConfig()
+    if kind == "toy":
+        from srcp_jax.envs.toy_env import ToyDynamicsConfig, ToyEnv, toy_bank
+
+        dyn = ToyDynamicsConfig(**env_info.get("toy_dynamics", {}))
+        env = ToyEnv(*toy_bank(env_info["train_trajectories"], env_info["train_bank_seed"]), mdp_cfg=mdp_cfg,
+                     dynamics=dyn)
+        eval_env = ToyEnv(*toy_bank(env_info["eval_trajectories"], env_info["eval_bank_seed"]), mdp_cfg=mdp_cfg,
+                          dynamics=dyn)
+        return env, eval_env
+    if kind == "mjx":
+        from srcp_jax import trajectories as trj
+        from srcp_jax.envs.mjx_env import MJXEnv, RandomizationConfig
+
+        cache = env_info.get("cache_dir")
+        train_set = trj.standard_set("train", n=env_info["train_trajectories"], cache_dir=cache,
+                                     run=env_info.get("train_run", 0))
+        eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
+        dr = RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
+        env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr)
+        eval_env = MJXEnv(eval_set.q, eval_set.qd, eval_set.lengths, mdp_cfg=mdp_cfg, randomization=dr)
+        return env, eval_env
+    raise ValueError(f"unknown env kind {kind!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Loggers (the library never imports one)
+# ------------------------------------------------------------------------------------------------
+
+
+class Logger:
+    def __init__(self, out: str, seeds: list[int], total: int, start_steps: int, use_tqdm: bool):
+        os.makedirs(out, exist_ok=True)
+        self.seeds = seeds
+        path = os.path.join(out, "metrics.csv")
+        new = not os.path.exists(path)
+        self.csv_fh = open(path, "a", newline="")
+        self.csv = csv.writer(self.csv_fh)
+        if new:
+            self.csv.writerow(["wall_s", "env_steps", "seed", "key", "value"])
+        self.evals_fh = open(os.path.join(out, "evals.jsonl"), "a")
+        self.tb = self._tensorboard(out)
+        self.bar = None
+        if use_tqdm:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, initial=start_steps, unit="step", unit_scale=True, dynamic_ncols=True,
+                                desc="env steps/seed")
+            except ImportError:
+                print("tqdm not importable: no progress bar")
+        self.last_step = start_steps
+
+    def _tensorboard(self, out):
+        writer_cls = None
+        for mod in ("torch.utils.tensorboard", "tensorboardX"):
+            try:
+                writer_cls = __import__(mod, fromlist=["SummaryWriter"]).SummaryWriter
+                break
+            except Exception:  # ImportError, or torch present without tensorboard
+                continue
+        if writer_cls is None:
+            print("TensorBoard writer not importable (torch.utils.tensorboard / tensorboardX): CSV only")
+            return None
+        return [writer_cls(os.path.join(out, "tb", f"seed{s}")) for s in self.seeds]
+
+    def __call__(self, step: int, metrics: dict):
+        wall = time.perf_counter() - _T_START
+        for key, v in metrics.items():
+            v = np.asarray(v, np.float64).reshape(-1)
+            for i, s in enumerate(self.seeds):
+                x = float(v[i] if v.size > 1 else v[0])
+                self.csv.writerow([f"{wall:.3f}", step, s, key, repr(x)])
+                if self.tb is not None and np.isfinite(x):
+                    self.tb[i].add_scalar(key, x, step)
+        self.csv_fh.flush()
+        if any(k.startswith("eval/") for k in metrics):
+            rec = {"env_steps": step, "wall_s": wall,
+                   "per_seed": {k: np.asarray(v).reshape(-1).tolist() for k, v in metrics.items()}}
+            self.evals_fh.write(json.dumps(rec) + "\n")
+            self.evals_fh.flush()
+            msg = (f"[eval @ {step}] joint err Σ {np.mean(metrics['eval/joint_err_sum_1e2rad']):.3f}e-2 rad "
+                   f"(baseline {np.mean(metrics['eval/baseline_joint_err_sum_1e2rad']):.3f}), improvement "
+                   f"{np.mean(metrics['eval/improvement_x']):.2f}x, reward {np.mean(metrics['eval/reward']):.3f}")
+            (self.bar.write if self.bar else print)(msg)
+        elif self.bar is not None:
+            self.bar.update(step - self.last_step)
+            mean = lambda k: float(np.mean(metrics[k])) if k in metrics else float("nan")  # noqa: E731
+            self.bar.set_postfix(reward=f"{mean('train/reward'):.3f}", q_loss=f"{mean('train/critic_loss'):.3f}",
+                                 sps=f"{mean('train/env_steps_per_s'):.0f}")
+        if not any(k.startswith("eval/") for k in metrics):
+            self.last_step = step
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+        self.csv_fh.close()
+        self.evals_fh.close()
+        for w in self.tb or []:
+            w.close()
+
+
+def read_evals(out: str) -> list[dict]:
+    path = os.path.join(out, "evals.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path) as fh:
+        return [json.loads(line) for line in fh if line.strip()]
+
+
+# ------------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", choices=("toy", "mjx"), default=None, help="default toy (fresh runs)")
+    ap.add_argument("--num-envs", type=int, default=None)
+    ap.add_argument("--seeds", type=int, default=None, help="number of seeds, vmapped in one jit")
+    ap.add_argument("--seed", type=int, default=None, help="first seed (seeds are seed .. seed + K - 1)")
+    ap.add_argument("--steps", type=int, default=None, help="total env steps PER SEED")
+    ap.add_argument("--eval-every", type=int, default=None, help="env steps per seed; 0: no periodic eval")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--checkpoint-dir", default=None)
+    ap.add_argument("--checkpoint-every", type=int, default=None, help="env steps per seed (default: at the end)")
+    ap.add_argument("--no-replay-in-checkpoint", action="store_true")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--time-limit-s", type=float, default=None)
+    ap.add_argument("--out", default=None, help="default results/pretrain_<env>")
+    ap.add_argument("--train-trajectories", type=int, default=None, help="toy: 256, mjx: 1000")
+    ap.add_argument("--eval-trajectories", type=int, default=None, help="toy: 32, mjx: 100 (validation)")
+    ap.add_argument("--train-run", type=int, default=0, help="mjx: training set of run r (seed TRAIN_SEED_BASE + r)")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="mjx: trajectory cache")
+    ap.add_argument("--randomize", action="store_true", help="mjx: per-episode domain randomisation")
+    ap.add_argument("--no-tqdm", action="store_true")
+    args = ap.parse_args(argv)
+
+    for name in ("num_envs", "seeds", "steps", "train_trajectories", "eval_trajectories", "checkpoint_every"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            ap.error(f"--{name.replace('_', '-')} must be positive, got {v}")
+    if args.eval_every is not None and args.eval_every < 0:
+        ap.error("--eval-every must be >= 0")
+    if args.resume and not args.checkpoint_dir:
+        ap.error("--resume needs --checkpoint-dir")
+
+    restored_cfgs = None
+    if args.resume and ckpt.latest_step(args.checkpoint_dir) is not None:
+        restored_cfgs = ckpt.read_configs(args.checkpoint_dir)
+    if restored_cfgs is not None:
+        path, sac_cfg, pcfg, mdp_cfg, env_info, meta = restored_cfgs
+        fixed = {"--env": args.env is not None and args.env != env_info.get("kind"),
+                 "--num-envs": args.num_envs is not None and args.num_envs != pcfg.num_envs,
+                 "--seeds": args.seeds is not None and args.seeds != pcfg.num_seeds,
+                 "--seed": args.seed is not None and args.seed != pcfg.seed}
+        bad = [k for k, differs in fixed.items() if differs]
+        if bad:
+            ap.error(f"resuming {path}: {', '.join(bad)} differ from the checkpoint's configs")
+        mutable = {}
+        if args.steps is not None:
+            mutable["total_env_steps"] = args.steps
+        if args.eval_every is not None:
+            mutable["eval_every"] = args.eval_every
+        try:
+            _, p2, applied = apply_overrides(sac_cfg, pcfg, args.override)
+        except ValueError as e:
+            ap.error(str(e))
+        for k in applied:
+            name = k.split(".", 1)[1]
+            if not k.startswith("pretrain.") or name not in ckpt.RESUME_MUTABLE_FIELDS:
+                ap.error(f"resuming: --override {k} is fixed by the checkpoint (only {ckpt.RESUME_MUTABLE_FIELDS})")
+            mutable[name] = getattr(p2, name)
+        kind = env_info["kind"]
+        print(f"resuming from {path} ({meta['env_steps']} env steps per seed)")
+    else:
+        kind = args.env or "toy"
+        pcfg = PretrainConfig()
+        if kind == "toy":  # CPU-sized defaults for the toy env (overridable)
+            pcfg = dataclasses.replace(pcfg, num_envs=64, batch_size=256, updates_per_iteration=16,
+                                       replay_capacity=200_000, learning_starts=2_000, eval_every=20_000,
+                                       total_env_steps=100_000, eval_episodes=32, chunk_iterations=25)
+        kw = {}
+        for a, f in (("num_envs", "num_envs"), ("seeds", "num_seeds"), ("seed", "seed"), ("steps", "total_env_steps"),
+                     ("eval_every", "eval_every")):
+            if getattr(args, a) is not None:
+                kw[f] = getattr(args, a)
+        try:
+            pcfg = dataclasses.replace(pcfg, **kw)
+            sac_cfg, pcfg, applied = apply_overrides(SACConfig(), pcfg, args.override)
+        except ValueError as e:
+            ap.error(str(e))
+        n_train = args.train_trajectories or (256 if kind == "toy" else 1000)
+        n_eval = args.eval_trajectories or (32 if kind == "toy" else 100)
+        if pcfg.eval_episodes > n_eval:
+            pcfg = dataclasses.replace(pcfg, eval_episodes=n_eval)
+        env_info = {"kind": kind, "train_trajectories": n_train, "eval_trajectories": n_eval,
+                    "mdp": mdp.MDPConfig().to_dict()}
+        if kind == "toy":
+            env_info.update(train_bank_seed=0, eval_bank_seed=1)
+        else:
+            env_info.update(train_run=args.train_run, cache_dir=args.cache_dir, randomize=args.randomize,
+                            eval_set="validation")
+        mutable = {}
+
+    out = args.out or f"results/pretrain_{kind}"
+    t0 = time.perf_counter()
+    env, eval_env = build_envs(env_info)
+    env_build_s = time.perf_counter() - t0
+    if restored_cfgs is not None:
+        trainer = ckpt.trainer_for(restored_cfgs, env, eval_env, **mutable)
+        restored = ckpt.restore(args.checkpoint_dir, trainer=trainer)
+        state = restored.state
+    else:
+        trainer = Pretrainer(env, sac_cfg, pcfg, eval_env)
+        state = None
+    pcfg = trainer.pcfg
+    print(f"env {kind}: {pcfg.num_envs} envs x {pcfg.num_seeds} seeds, {pcfg.total_env_steps} steps/seed, "
+          f"batch {pcfg.batch_size}, {pcfg.updates_per_iteration} updates/iteration (utd {pcfg.utd:.4g}, each "
+          f"transition replayed {pcfg.replay_ratio_samples:.1f}x), lr period {trainer.sac_cfg.lr_period_updates} "
+          f"updates, chunk {pcfg.env_steps_per_chunk} steps/seed")
+
+    seeds = trainer.seeds()
+    start_steps = 0 if state is None else trainer.env_steps(state)
+    logger = Logger(out, seeds, pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm)
+    configs = ckpt.configs_of(trainer, env_info)
+
+    def checkpoint_fn(st, steps):
+        if args.checkpoint_dir:
+            p = ckpt.save(args.checkpoint_dir, st, configs, include_replay=not args.no_replay_in_checkpoint,
+                          env_steps=steps)
+            (logger.bar.write if logger.bar else print)(f"checkpoint {p}")
+
+    try:
+        res = train(trainer, state, progress_fn=logger, checkpoint_fn=checkpoint_fn if args.checkpoint_dir else None,
+                    checkpoint_every=args.checkpoint_every, time_limit_s=args.time_limit_s, start_time=_T_START)
+    finally:
+        logger.close()
+
+    evals = read_evals(out)
+    final = res.evals[-1][1] if res.evals else None
+    curve = [{"env_steps": e["env_steps"],
+              "joint_err_sum_1e2rad": e["per_seed"]["eval/joint_err_sum_1e2rad"],
+              "improvement_x": e["per_seed"]["eval/improvement_x"],
+              "reward": e["per_seed"]["eval/reward"]} for e in evals]
+    summary = {
+        "env": kind,
+        "stopped": res.stopped,
+        "env_steps_per_seed": res.env_steps,
+        "total_env_steps_per_seed": pcfg.total_env_steps,
+        "wallclock_s": time.perf_counter() - _T_START,
+        "compile_s": res.compile_s,
+        "compile_breakdown_s": dict(trainer.compile_s),
+        "env_build_s": env_build_s,
+        "train_loop_s": res.wallclock_s,
+        "chunks_this_invocation": res.chunks,
+        "env_steps_per_s_per_seed": (res.env_steps - start_steps) / max(res.wallclock_s - res.compile_s, 1e-9),
+        "resumed_from": None if restored_cfgs is None else str(restored_cfgs[0]),
+        "seeds": seeds,
+        "final_eval": None if final is None else {k: np.asarray(v).tolist() for k, v in final.items()},
+        "improvement_x_per_seed": None if final is None else np.asarray(final["eval/improvement_x"]).tolist(),
+        "baseline": res.baseline,
+        "learning_curve": curve,
+        "configs": {"sac": trainer.sac_cfg.to_dict(), "pretrain": pcfg.to_dict(), "env": env_info},
+        "derived": {"utd": pcfg.utd, "replay_ratio_samples": pcfg.replay_ratio_samples,
+                    "lr_period_updates": trainer.sac_cfg.lr_period_updates,
+                    "first_update_iteration": trainer.first_update_iteration},
+        "overrides": {k: v for k, v in applied.items()} if restored_cfgs is None else mutable,
+        **provenance.provenance(configs_json(configs), seeds),
+    }
+    path = os.path.join(out, "summary.json")
+    provenance.write_json(path, summary)
+    if final is not None:
+        imp = np.asarray(final["eval/improvement_x"]).tolist()
+        print(f"final eval @ {res.evals[-1][0]}: joint err Σ {np.asarray(final['eval/joint_err_sum_1e2rad']).tolist()} "
+              f"e-2 rad vs baseline {res.baseline['joint_err_sum_1e2rad']:.3f}; improvement_x {imp}")
+    print(f"stopped: {res.stopped} at {res.env_steps} env steps/seed; wallclock {summary['wallclock_s']:.1f} s "
+          f"(compile {res.compile_s:.1f} s); wrote {path}")
+    return summary
+
+
+def configs_json(configs: dict) -> dict:
+    return {k: (v.to_dict() if hasattr(v, "to_dict") else v) for k, v in configs.items()}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,233 @@
+"""A cheap pure-JAX stand-in for the MJX env: FOR CPU TESTS AND SMOKE RUNS ONLY.
+
+Vmapped MJX is pathologically slow on CPU (shared/reference/platform_notes.md), so the training
+loop's tests and CPU smoke runs use this env. It has the SAME interface as `MJXEnv`
+(`obs_size`, `action_size`, `mdp_cfg`, `num_traj`, `bank_len`, `reset(rng, traj=None)`,
+`step(state, u)`, `step_autoreset(state, u)`, and an `EnvState` with `obs`, `reward`,
+`terminal`, `truncated`, `metrics` {e_q, e_v, abs_err_q, abs_err_v, abort_reason, clipped}) and
+the SAME MDP: `mdp.apply_action` (scale -> 4 Hz filter -> corrected, clipped reference),
+`mdp.reward`, `mdp.make_obs`, the history, `mdp.reference_window` over an on-device trajectory
+bank, the same episode convention (at step t the action corrects point t+1; `truncated` when
+point L-1 is reached; `terminal` on a safety abort: path tolerance or a non-finite state). Only
+the physics differs. Nothing learned on it says anything about the robot.
+
+Physics: a first-order lag per joint with an imperfect velocity feed-forward and a constant
+per-joint offset (think of gravity sag), on the commanded (corrected) point q_f, q̇_f:
+
+    q(t+1) = q(t) + k ⊙ (q_f - q(t)) + c ⊙ dt ⊙ q̇_f + b,      q̇(t+1) = (q(t+1) - q(t)) / dt,
+
+with k in (0, 1) (lag), c = γ (1 - k), γ < 1 (feed-forward that under-compensates the lag) and b
+the offset. Under the uncorrected reference the joint settles at q_r + b/k when at rest and lags
+by (1 - k)(1 - γ) v dt per step while the reference moves at v; both are errors a policy can
+learn to remove: the steady offset needs a_q ≈ -b/k (chosen well inside a_max,q = 0.0356 rad),
+the lag a feed-forward that the state's p_r(t+1), p_r(t+2) make observable. Episodes start at
+rest at q_r(0) + b/k (the settled pose under the uncorrected command, as the MJX env starts at
+its static equilibrium). Optional per-episode randomisation multiplies b by U(1 - r, 1 + r), and
+optional encoder noise is added to the observation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srcp_jax import baxter_facts as bf
+from srcp_jax import mdp
+
+ABORT_NONE, ABORT_PATH, ABORT_LIMIT, ABORT_NONFINITE = 0, 1, 2, 3  # same codes as the MJX env
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyDynamicsConfig:
+    """Per-joint lag k, feed-forward fraction γ and steady-state offset e_ss = b/k (rad)."""
+
+    lag: tuple = (0.55, 0.6, 0.65, 0.6, 0.7, 0.7, 0.75)
+    feedforward: float = 0.6
+    steady_offset: tuple = (0.012, -0.018, 0.008, 0.015, -0.01, 0.012, -0.006)
+    offset_randomization: float = 0.0  # r: b *= U(1 - r, 1 + r) per episode
+    encoder_noise_q: float = 0.0
+    encoder_noise_qd: float = 0.0
+
+    def __post_init__(self):
+        for name in ("lag", "steady_offset"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != bf.NUM_JOINTS:
+                raise ValueError(f"ToyDynamicsConfig.{name} needs {bf.NUM_JOINTS} values, got {len(v)}")
+            object.__setattr__(self, name, v)
+        if not all(0.0 < k <= 1.0 for k in self.lag):
+            raise ValueError(f"ToyDynamicsConfig.lag must be in (0, 1], got {self.lag}")
+        if not 0.0 <= self.feedforward <= 1.0:
+            raise ValueError(f"ToyDynamicsConfig.feedforward must be in [0, 1], got {self.feedforward}")
+        if not 0.0 <= self.offset_randomization < 1.0:
+            raise ValueError("ToyDynamicsConfig.offset_randomization must be in [0, 1)")
+
+
+@flax.struct.dataclass
+class ToyEnvState:
+    q: jnp.ndarray  # (7,) true joint positions
+    qd: jnp.ndarray  # (7,) true joint velocities
+    offset: jnp.ndarray  # (7,) this episode's b
+    carry: mdp.ControlCarry
+    hist: mdp.History
+    traj: jnp.ndarray  # () int32 index into the bank
+    t: jnp.ndarray  # () int32
+    obs: jnp.ndarray  # (112,)
+    reward: jnp.ndarray
+    terminal: jnp.ndarray  # safety abort
+    truncated: jnp.ndarray  # trajectory end
+    metrics: dict
+    rng: jnp.ndarray
+
+
+class ToyEnv:
+    """Static things only: configs and the trajectory bank on device (see the module docstring)."""
+
+    obs_size = mdp.OBS_SIZE
+    action_size = mdp.ACTION_SIZE
+
+    def __init__(self, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
+                 mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),
+                 dynamics: ToyDynamicsConfig = ToyDynamicsConfig(),
+                 path_tolerance: float = 0.35):
+        bank_q = np.asarray(bank_q, np.float32)
+        if bank_q.ndim != 3 or bank_q.shape[-1] != 7 or bank_qd is None or np.shape(bank_qd) != bank_q.shape:
+            raise ValueError(f"trajectory bank must be (N, T, 7) positions and velocities, got {bank_q.shape}")
+        bank_len = np.asarray(bank_len, np.int32)
+        if bank_len.shape != (bank_q.shape[0],) or bank_len.min() < 3 or bank_len.max() > bank_q.shape[1]:
+            raise ValueError("bank_len must be (N,) with 3 <= length <= T_max")
+        self.mdp_cfg, self.dynamics, self.path_tolerance = mdp_cfg, dynamics, float(path_tolerance)
+        self.bank_q = jnp.asarray(bank_q)
+        self.bank_qd = jnp.asarray(np.asarray(bank_qd, np.float32))
+        self.bank_len = jnp.asarray(bank_len)
+        self.num_traj = int(bank_q.shape[0])
+        k = np.asarray(dynamics.lag, np.float32)
+        self._k = jnp.asarray(k)
+        self._c = jnp.asarray(dynamics.feedforward * (1.0 - k), jnp.float32)
+        self._b = jnp.asarray(k * np.asarray(dynamics.steady_offset, np.float32))
+        self._e_ss = jnp.asarray(np.asarray(dynamics.steady_offset, np.float32))
+
+    @classmethod
+    def from_trajectory_set(cls, ts, **kw) -> "ToyEnv":
+        """Build from a `srcp_jax.trajectories.TrajectorySet`."""
+        return cls(ts.q, ts.qd, ts.lengths, **kw)
+
+    # ------------------------------------------------------------------ helpers
+    def _ref(self, traj, t):
+        return mdp.reference_window(self.bank_q[traj], self.bank_qd[traj], self.bank_len[traj], t)
+
+    def _encoders(self, rng, q, qd):
+        d = self.dynamics
+        if d.encoder_noise_q == 0.0 and d.encoder_noise_qd == 0.0:
+            return q, qd
+        k1, k2 = jax.random.split(rng)
+        return (q + d.encoder_noise_q * jax.random.normal(k1, (7,)),
+                qd + d.encoder_noise_qd * jax.random.normal(k2, (7,)))
+
+    # ------------------------------------------------------------------ API
+    def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> ToyEnvState:
+        rng, k_traj, k_phys, k_obs = jax.random.split(rng, 4)
+        if traj is None:
+            traj = jax.random.randint(k_traj, (), 0, self.num_traj)
+        traj = jnp.asarray(traj, jnp.int32)
+        r = self.dynamics.offset_randomization
+        scale = jax.random.uniform(k_phys, (7,), minval=1.0 - r, maxval=1.0 + r) if r > 0 else jnp.ones(7)
+        offset = self._b * scale
+        p_r0, p_r1, p_r2 = self._ref(traj, 0)
+        q = p_r0[:7] + offset / self._k
+        qd = jnp.zeros(7, jnp.float32)
+        qo, qdo = self._encoders(k_obs, q, qd)
+        hist = mdp.history_init(jnp.concatenate([qo, qdo]))
+        carry = mdp.carry_init(self.mdp_cfg, p_r0[:7], p_r0[7:])
+        obs = mdp.make_obs(self.mdp_cfg, hist, p_r0, p_r1, p_r2)
+        z7 = jnp.zeros(7, jnp.float32)
+        metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
+                   "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+        return ToyEnvState(q=q, qd=qd, offset=offset, carry=carry, hist=hist, traj=traj, t=jnp.int32(0), obs=obs,
+                           reward=jnp.float32(0.0), terminal=jnp.bool_(False), truncated=jnp.bool_(False),
+                           metrics=metrics, rng=rng)
+
+    def step(self, state: ToyEnvState, u: jnp.ndarray) -> ToyEnvState:
+        cfg = self.mdp_cfg
+        rng, k_obs = jax.random.split(state.rng)
+        t = state.t
+        _, p_r1, _ = self._ref(state.traj, t)
+        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:])
+        q_true = state.q + self._k * (q_f - state.q) + self._c * cfg.dt * qd_f + state.offset
+        qd_true = (q_true - state.q) / cfg.dt
+        q, qd = self._encoders(k_obs, q_true, qd_true)
+        r, rm = mdp.reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
+        finite = jnp.all(jnp.isfinite(q_true)) & jnp.all(jnp.isfinite(qd_true))
+        path = jnp.any(jnp.abs(q_true - q_f) > self.path_tolerance)
+        reason = jnp.where(~finite, ABORT_NONFINITE, jnp.where(path, ABORT_PATH, ABORT_NONE)).astype(jnp.int32)
+        terminal = reason > 0
+        t1 = t + 1
+        truncated = (t1 >= self.bank_len[state.traj] - 1) & ~terminal
+        q = jnp.where(finite, q, state.hist.p_o[2, :7])
+        qd = jnp.where(finite, qd, state.hist.p_o[2, 7:])
+        q_true = jnp.where(finite, q_true, state.q)
+        qd_true = jnp.where(finite, qd_true, state.qd)
+        r = jnp.where(finite, r, 0.0)
+        hist = mdp.history_push(state.hist, jnp.concatenate([q, qd]), a_applied)
+        obs = mdp.make_obs(cfg, hist, *self._ref(state.traj, t1))
+        clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
+        metrics = {"e_q": rm["e_q"], "e_v": rm["e_v"], "abs_err_q": rm["abs_err_q"], "abs_err_v": rm["abs_err_v"],
+                   "abort_reason": reason, "clipped": clipped}
+        return state.replace(q=q_true, qd=qd_true, carry=carry, hist=hist, t=t1, obs=obs,
+                             reward=r.astype(jnp.float32), terminal=terminal, truncated=truncated,
+                             metrics=metrics, rng=rng)
+
+    def step_autoreset(self, state: ToyEnvState, u: jnp.ndarray):
+        """step, then reset (fresh trajectory) where the episode ended. Returns (transition_state,
+        next_state), exactly as `MJXEnv.step_autoreset`."""
+        nxt = self.step(state, u)
+        done = nxt.terminal | nxt.truncated
+        rng, k = jax.random.split(nxt.rng)
+        fresh = self.reset(k)
+        cont = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt.replace(rng=rng))
+        return nxt, cont
+
+
+# ----------------------------------------------------------------------------------------------
+# A cheap trajectory bank (numpy; no IK): random minimum-jerk moves through joint-space waypoints
+# ----------------------------------------------------------------------------------------------
+
+
+def toy_bank(n: int, seed: int = 0, *, n_waypoints: tuple = (2, 3), amplitude: float = 0.5,
+             speed_fraction: float = 0.8, dt: float = 0.05, min_segment_s: float = 0.5):
+    """(q, qd, lengths): n rest-to-rest minimum-jerk trajectories through `n_waypoints` random
+    joint-space points within ±amplitude rad of the neutral pose (clipped 0.1 rad inside the limits),
+    each segment's duration the smallest keeping |q̇| <= speed_fraction q̇_lim and |q̈| <= q̈_lim.
+    Deterministic under `seed`. For the toy env only: the real banks come from
+    `srcp_jax.trajectories` (workspace waypoints + IK)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = bf.Q_LOWER + 0.1, bf.Q_UPPER - 0.1
+    vmax, amax = speed_fraction * bf.QD_LIMIT, bf.QDD_LIMIT
+    trajs = []
+    for _ in range(n):
+        k = int(rng.integers(n_waypoints[0], n_waypoints[1] + 1))
+        pts = [np.clip(bf.NEUTRAL_Q + rng.uniform(-amplitude, amplitude, 7), lo, hi) for _ in range(k)]
+        qs, vs = [pts[0][None]], [np.zeros((1, 7))]
+        for a, b in zip(pts[:-1], pts[1:]):
+            dq = np.abs(b - a)
+            T = max(min_segment_s, float(np.max(1.875 * dq / vmax)), float(np.sqrt(np.max(5.7735 * dq / amax))))
+            m = int(np.ceil(T / dt))
+            T = m * dt
+            tau = (np.arange(1, m + 1) / m)[:, None]
+            s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+            ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+            qs.append(a + s * (b - a))
+            vs.append(ds * (b - a))
+        trajs.append((np.concatenate(qs), np.concatenate(vs)))
+    lengths = np.array([t[0].shape[0] for t in trajs], np.int32)
+    t_max = int(lengths.max())
+    q = np.zeros((n, t_max, 7), np.float32)
+    qd = np.zeros((n, t_max, 7), np.float32)
+    for i, (tq, tv) in enumerate(trajs):
+        q[i, : len(tq)], qd[i, : len(tq)] = tq, tv
+        q[i, len(tq):] = tq[-1]
+    return q, qd, lengths

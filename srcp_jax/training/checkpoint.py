@@ -1,0 +1,561 @@
+"""Checkpoints of the whole pretraining state (orbax), and the handoff to fine-tuning.
+
+Layout of a checkpoint directory (`save(directory, ...)` writes one step into it):
+
+    directory/
+      latest                      name of the newest complete step (text; replaced atomically)
+      step_000001228800/          one checkpoint, env steps per seed in the name
+        configs.json              {"sac", "pretrain", "mdp", "env"}: SACConfig (as trained, i.e.
+                                  resolved), PretrainConfig, MDPConfig, free-form env description
+        meta.json                 format, env steps, iteration, seeds, include_replay, the MDP config
+                                  hash, jax version/backend of the writer, leaf paths/shapes/dtypes
+        state/                    orbax PyTree: agent (actor, critics, target critics, the three
+                                  optimiser states, log_alpha, update rng, update counter), env
+                                  states, episode accumulators, collection rngs, seeds, iteration
+        replay/                   orbax PyTree: the replay buffers (only with include_replay)
+
+* Portable: every leaf is converted to numpy before saving (no shardings, no device types, raw
+  uint32 PRNG keys), so a checkpoint written with jax 0.11 on a GPU loads with jax 0.10 on a CPU
+  and vice versa; `restore` puts the arrays on the current default device. Leaves are matched by
+  their tree path, falling back to tree order (with shape/dtype checks) if a jax version names
+  paths differently.
+* Atomic: a step is written into a hidden temporary directory and renamed into place, then
+  `latest` is replaced with os.replace; an interrupted save never touches the previous good
+  checkpoint. Only the newest `keep` steps are kept (older ones are deleted after the new one
+  is committed).
+* Self-describing: `restore(directory)` rebuilds the agent from configs.json alone (no training
+  script); with an env it rebuilds the whole `PretrainState` and checks the checkpoint's MDPConfig
+  against the env's (`MDPConfig.check_compatible`, raising `MDPMismatchError`). Missing, partial
+  or corrupt checkpoints raise `CheckpointError` naming the path.
+
+`handoff(agent, keep_optimizer=False, keep_lr_phase=False)` prepares a pretrained agent for
+fine-tuning: actor, critics, target critics and alpha are carried; optimiser states and the LR
+schedule phase are reset unless asked; the replay is carried only if asked.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+import uuid
+import warnings
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple, Optional, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from srcp_jax import mdp
+from srcp_jax.agents import sac
+from srcp_jax.agents.replay import HostReplay, ReplayBuffer
+from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, PretrainState
+
+FORMAT_VERSION = "srcp_jax.checkpoint/1"
+_STEP_PREFIX = "step_"
+PathLike = Union[str, os.PathLike]
+
+# PretrainConfig fields that may differ between a checkpoint and the trainer that resumes it.
+RESUME_MUTABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "eval_seed", "chunk_iterations")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete, corrupt or does not fit the requested structure."""
+
+
+class MDPMismatchError(ValueError):
+    """The checkpoint's MDPConfig differs from the env's."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Pytree <-> nested dict of numpy arrays
+# ------------------------------------------------------------------------------------------------
+
+
+def _entry_name(entry) -> str:
+    for attr in ("name", "key", "idx"):
+        if hasattr(entry, attr):
+            return str(getattr(entry, attr))
+    return str(entry)
+
+
+def _flat(tree) -> list[tuple[str, Any]]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [("/".join(_entry_name(e) for e in path), leaf) for path, leaf in leaves]
+
+
+def _nest(flat: list[tuple[str, Any]]) -> dict:
+    out: dict = {}
+    for key, value in flat:
+        node = out
+        parts = key.split("/")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out
+
+
+def _unnest(nested, prefix="") -> dict[str, Any]:
+    out = {}
+    for k, v in nested.items():
+        key = f"{prefix}/{k}" if prefix else str(k)
+        if isinstance(v, Mapping):
+            out.update(_unnest(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+def _to_numpy(tree) -> list[tuple[str, np.ndarray]]:
+    host = jax.device_get(tree)
+    return [(k, np.asarray(v)) for k, v in _flat(host)]
+
+
+def _size(shape) -> int:
+    return int(np.prod(shape, dtype=np.int64))
+
+
+def _fill(template, restored: dict[str, np.ndarray], where: Path, what: str):
+    """Put `restored` (path -> array) into the structure of `template` (ShapeDtypeStructs),
+    on the default device; by path, else by order. Zero-size leaves (orbax cannot store them,
+    e.g. MJX's empty contact arrays) are not saved and come back as empty arrays."""
+    tmpl = _flat(template)
+    stored = [(k, t) for k, t in tmpl if _size(t.shape) > 0]
+    names = [k for k, _ in stored]
+    if set(names) == set(restored):
+        values = {k: restored[k] for k in names}
+    elif len(restored) == len(stored):
+        values = dict(zip(names, restored.values()))
+        warnings.warn(f"{where}: {what} leaf paths differ from this jax version's; matching by tree order",
+                      RuntimeWarning, stacklevel=3)
+    else:
+        missing = sorted(set(names) - set(restored))[:5]
+        extra = sorted(set(restored) - set(names))[:5]
+        raise CheckpointError(
+            f"checkpoint {where}: {what} does not fit the expected structure ({len(restored)} leaves saved, "
+            f"{len(stored)} expected; missing e.g. {missing}, unexpected e.g. {extra})")
+    arrays = []
+    for name, t in tmpl:
+        if _size(t.shape) == 0:
+            arrays.append(jnp.zeros(t.shape, t.dtype))
+            continue
+        v = np.asarray(values[name])
+        if tuple(v.shape) != tuple(t.shape) or np.dtype(v.dtype) != np.dtype(t.dtype):
+            raise CheckpointError(f"checkpoint {where}: {what} leaf {name!r} has shape {v.shape} {v.dtype}, "
+                                  f"expected {tuple(t.shape)} {np.dtype(t.dtype)}")
+        arrays.append(jnp.asarray(v))
+    return jax.tree.unflatten(jax.tree.structure(template), arrays)
+
+
+def _orbax():
+    import orbax.checkpoint as ocp  # noqa: PLC0415 (import cost only when used)
+
+    return ocp
+
+
+def _orbax_save(path: Path, flat: list[tuple[str, np.ndarray]]):
+    ocp = _orbax()
+    ckptr = ocp.PyTreeCheckpointer()
+    ckptr.save(os.fspath(Path(path).absolute()), _nest([(k, v) for k, v in flat if v.size > 0]))
+
+
+def _orbax_restore(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is missing (incomplete or deleted checkpoint)")
+    ocp = _orbax()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            nested = ocp.PyTreeCheckpointer().restore(os.fspath(Path(path).absolute()))
+    except Exception as e:  # orbax / tensorstore raise many types for damaged files
+        raise CheckpointError(f"checkpoint {path} could not be read (corrupt?): {type(e).__name__}: {e}") from e
+    return {k: np.asarray(v) for k, v in _unnest(nested).items()}
+
+
+# ------------------------------------------------------------------------------------------------
+# Save
+# ------------------------------------------------------------------------------------------------
+
+
+def configs_of(trainer: Pretrainer, env_info: Optional[Mapping[str, Any]] = None) -> dict:
+    """The configs dict `save` expects, from a trainer (its resolved SACConfig)."""
+    return {"sac": trainer.sac_cfg, "pretrain": trainer.pcfg, "mdp": trainer.env.mdp_cfg,
+            "env": dict(env_info or {})}
+
+
+def _configs_json(configs: Mapping[str, Any]) -> dict:
+    missing = [k for k in ("sac", "pretrain", "mdp") if k not in configs]
+    if missing:
+        raise ValueError(f"configs needs keys 'sac', 'pretrain', 'mdp' (missing {missing})")
+    unknown = sorted(set(configs) - {"sac", "pretrain", "mdp", "env"})
+    if unknown:
+        raise ValueError(f"unknown configs keys {unknown}")
+    out = {}
+    for k, cls in (("sac", sac.SACConfig), ("pretrain", PretrainConfig), ("mdp", mdp.MDPConfig)):
+        c = configs[k]
+        if not isinstance(c, cls):
+            raise TypeError(f"configs[{k!r}] must be a {cls.__name__}, got {type(c).__name__}")
+        out[k] = c.to_dict()
+    out["env"] = json.loads(json.dumps(dict(configs.get("env") or {}), default=str))
+    return out
+
+
+def _write_json(path: Path, payload) -> None:
+    with open(path, "w") as fh:
+        json.dump(payload, fh, indent=2, sort_keys=True)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def step_name(env_steps: int) -> str:
+    return f"{_STEP_PREFIX}{int(env_steps):012d}"
+
+
+def save(directory: PathLike, state: PretrainState, configs: Mapping[str, Any], include_replay: bool = True,
+         *, env_steps: Optional[int] = None, keep: int = 3, extra_meta: Optional[Mapping[str, Any]] = None) -> Path:
+    """Write the whole `state` (+ replay if `include_replay`) and `configs` as a new step of
+    `directory`; returns the step's path. `env_steps` names the step (default: iteration x
+    num_envs x env_steps_per_iteration). Atomic (see the module docstring)."""
+    directory = Path(directory).absolute()  # orbax needs absolute paths
+    directory.mkdir(parents=True, exist_ok=True)
+    cj = _configs_json(configs)
+    pcfg = configs["pretrain"]
+    if env_steps is None:
+        env_steps = int(state.iteration) * pcfg.num_envs * pcfg.env_steps_per_iteration
+    name = step_name(env_steps)
+    final = directory / name
+    tmp = directory / f".tmp-{name}-{uuid.uuid4().hex[:8]}"
+    body = state.replace(replay=None)
+    state_flat = _to_numpy(body)
+    try:
+        tmp.mkdir()
+        _orbax_save(tmp / "state", state_flat)
+        replay_flat = []
+        if include_replay:
+            replay_flat = _to_numpy(state.replay)
+            _orbax_save(tmp / "replay", replay_flat)
+        _write_json(tmp / "configs.json", cj)
+        meta = {
+            "format": FORMAT_VERSION,
+            "env_steps": int(env_steps),
+            "iteration": int(state.iteration),
+            "num_seeds": int(state.seeds.shape[0]),
+            "seeds": [int(s) for s in np.asarray(state.seeds)],
+            "agent_updates": [int(s) for s in np.asarray(state.agent.step)],
+            "include_replay": bool(include_replay),
+            "mdp_config_hash": configs["mdp"].config_hash(),
+            "written_by": {"jax": jax.__version__, "backend": jax.default_backend(),
+                           "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+            "leaves": {"state": {k: [list(v.shape), str(v.dtype)] for k, v in state_flat},
+                       "replay": {k: [list(v.shape), str(v.dtype)] for k, v in replay_flat}},
+            **dict(extra_meta or {}),
+        }
+        _write_json(tmp / "meta.json", meta)  # written last: its presence marks a complete step
+        if final.exists():  # re-saving the same step: move the old one aside first
+            trash = directory / f".trash-{name}-{uuid.uuid4().hex[:8]}"
+            os.rename(final, trash)
+            os.rename(tmp, final)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    latest_tmp = directory / f".latest-{uuid.uuid4().hex[:8]}"
+    latest_tmp.write_text(name + "\n")
+    os.replace(latest_tmp, directory / "latest")
+    if keep and keep > 0:
+        for old in list_steps(directory)[:-keep]:
+            if old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+# ------------------------------------------------------------------------------------------------
+# Restore
+# ------------------------------------------------------------------------------------------------
+
+
+def list_steps(directory: PathLike) -> list[Path]:
+    """Complete steps (those with meta.json), oldest first."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    steps = [p for p in directory.iterdir()
+             if p.is_dir() and p.name.startswith(_STEP_PREFIX) and (p / "meta.json").is_file()]
+    return sorted(steps, key=lambda p: p.name)
+
+
+def latest_step(directory: PathLike) -> Optional[Path]:
+    """The step named by `latest`, else the newest complete step, else None."""
+    directory = Path(directory)
+    marker = directory / "latest"
+    if marker.is_file():
+        p = directory / marker.read_text().strip()
+        if (p / "meta.json").is_file():
+            return p
+    steps = list_steps(directory)
+    return steps[-1] if steps else None
+
+
+def _resolve_path(directory: PathLike, step: Optional[int]) -> Path:
+    directory = Path(directory).absolute()  # orbax needs absolute paths
+    if (directory / "meta.json").is_file():  # a step directory itself
+        return directory
+    if not directory.exists():
+        raise CheckpointError(f"checkpoint directory {directory} does not exist")
+    if step is not None:
+        p = directory / step_name(step)
+        if not (p / "meta.json").is_file():
+            raise CheckpointError(f"checkpoint {p} does not exist or is incomplete (no meta.json)")
+        return p
+    p = latest_step(directory)
+    if p is None:
+        raise CheckpointError(f"no complete checkpoint in {directory}")
+    return p
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except FileNotFoundError as e:
+        raise CheckpointError(f"checkpoint file {path} is missing") from e
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"checkpoint file {path} could not be read (corrupt?): {e}") from e
+
+
+@dataclasses.dataclass
+class Restored:
+    path: Path
+    sac_cfg: sac.SACConfig
+    pretrain_cfg: PretrainConfig
+    mdp_cfg: mdp.MDPConfig
+    env_info: dict
+    meta: dict
+    agent: sac.SACAgent  # seed-batched (leading axis num_seeds)
+    state: Optional[PretrainState]  # the whole state (with an env or trainer), else None
+    trainer: Optional[Pretrainer]  # the trainer the state fits (built if only an env was given)
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.meta["env_steps"])
+
+    @property
+    def replay(self) -> Optional[ReplayBuffer]:
+        return None if self.state is None else self.state.replay
+
+    def agent_for_seed(self, i: int = 0) -> sac.SACAgent:
+        """One seed's agent (unbatched leaves), e.g. for `handoff` or evaluation."""
+        return jax.tree.map(lambda x: x[i], self.agent)
+
+    def replay_for_seed(self, i: int = 0) -> Optional[ReplayBuffer]:
+        r = self.replay
+        return None if r is None or not self.meta.get("include_replay") else jax.tree.map(lambda x: x[i], r)
+
+
+def read_configs(directory: PathLike, step: Optional[int] = None):
+    """(path, SACConfig, PretrainConfig, MDPConfig, env_info, meta) of a checkpoint, no arrays read."""
+    path = _resolve_path(directory, step)
+    meta = _read_json(path / "meta.json")
+    if meta.get("format") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT_VERSION!r}")
+    cj = _read_json(path / "configs.json")
+    try:
+        sac_cfg = sac.SACConfig.from_dict(cj["sac"])
+        pcfg = PretrainConfig.from_dict(cj["pretrain"])
+        mdp_cfg = mdp.MDPConfig.from_dict(cj["mdp"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path / 'configs.json'} holds invalid configs: {e}") from e
+    if mdp_cfg.config_hash() != meta.get("mdp_config_hash"):
+        raise CheckpointError(f"checkpoint {path}: configs.json's MDPConfig hash {mdp_cfg.config_hash()} differs from "
+                              f"meta.json's {meta.get('mdp_config_hash')} (edited or corrupt)")
+    return path, sac_cfg, pcfg, mdp_cfg, cj.get("env", {}), meta
+
+
+def check_mdp(ckpt_mdp: mdp.MDPConfig, env_mdp: mdp.MDPConfig, path) -> None:
+    try:
+        ckpt_mdp.check_compatible(env_mdp)
+    except ValueError as e:
+        raise MDPMismatchError(
+            f"checkpoint {path} was trained on a different MDP (hash {ckpt_mdp.config_hash()}) than the env's "
+            f"(hash {env_mdp.config_hash()}): {e}") from e
+
+
+def _check_trainer(trainer: Pretrainer, sac_cfg, pcfg, path):
+    if trainer.sac_cfg != sac_cfg:
+        a, b = trainer.sac_cfg.to_dict(), sac_cfg.to_dict()
+        diff = [f"{k}: trainer {a[k]!r} != checkpoint {b[k]!r}" for k in a if a[k] != b.get(k)]
+        raise CheckpointError(f"checkpoint {path}: the trainer's SACConfig differs: " + "; ".join(diff))
+    a, b = trainer.pcfg.to_dict(), pcfg.to_dict()
+    diff = [f"{k}: trainer {a[k]!r} != checkpoint {b[k]!r}" for k in a
+            if a[k] != b[k] and k not in RESUME_MUTABLE_FIELDS + ("lr_period_updates", "lr_period_episodes")]
+    if diff:
+        raise CheckpointError(f"checkpoint {path}: the trainer's PretrainConfig differs in fields that a resume "
+                              "must keep: " + "; ".join(diff))
+
+
+def trainer_for(restored_cfgs, env, eval_env=None, **pcfg_overrides) -> Pretrainer:
+    """A Pretrainer that fits a checkpoint's configs (SACConfig used as trained)."""
+    _, sac_cfg, pcfg, _, _, _ = restored_cfgs
+    bad = sorted(set(pcfg_overrides) - set(RESUME_MUTABLE_FIELDS))
+    if bad:
+        raise ValueError(f"a resumed run may only change {RESUME_MUTABLE_FIELDS}, not {bad}")
+    pcfg = dataclasses.replace(pcfg, lr_period_updates=sac_cfg.lr_period_updates, **pcfg_overrides)
+    return Pretrainer(env, sac_cfg, pcfg, eval_env)
+
+
+def restore(directory: PathLike, env=None, *, trainer: Optional[Pretrainer] = None, step: Optional[int] = None,
+            include_replay: bool = True) -> Restored:
+    """Read a checkpoint (the `latest` step of `directory`, or `step`, or a step directory).
+
+    * no env, no trainer: the agent only (seed-batched), rebuilt from configs.json.
+    * `env`: also the whole PretrainState, after checking the MDPConfig (MDPMismatchError); a
+      fitting Pretrainer (without eval env) is built and returned in `.trainer`.
+    * `trainer`: the state for that trainer (its env's MDP, SACConfig and shape-relevant
+      PretrainConfig fields must match the checkpoint; see RESUME_MUTABLE_FIELDS).
+    `include_replay=False`, or a checkpoint saved without one, gives empty replay buffers.
+    """
+    cfgs = read_configs(directory, step)
+    path, sac_cfg, pcfg, mdp_cfg, env_info, meta = cfgs
+    if trainer is not None:
+        env = trainer.env
+    if env is not None and getattr(env, "mdp_cfg", None) is not None:
+        check_mdp(mdp_cfg, env.mdp_cfg, path)
+    num_seeds = int(meta["num_seeds"])
+    keys = jnp.zeros((num_seeds, 2), jnp.uint32)
+    flat = _orbax_restore(path / "state")
+    state = None
+    if env is None:
+        template = jax.eval_shape(lambda k: jax.vmap(lambda kk: sac.create_agent(kk, sac_cfg))(k), keys)
+        agent_flat = {k[len("agent/"):]: v for k, v in flat.items() if k.startswith("agent/")}
+        agent = _fill(template, agent_flat, path / "state", "agent")
+    else:
+        if trainer is None:
+            trainer = trainer_for(cfgs, env)
+        else:
+            _check_trainer(trainer, sac_cfg, pcfg, path)
+        template = trainer.state_template(num_seeds)
+        body = _fill(template.replace(replay=None), flat, path / "state", "state")
+        replay_tmpl = template.replay
+        if include_replay and meta.get("include_replay"):
+            replay = _fill(replay_tmpl, _orbax_restore(path / "replay"), path / "replay", "replay")
+        else:
+            replay = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), replay_tmpl)
+        state = body.replace(replay=replay)
+        agent = state.agent
+    return Restored(path=path, sac_cfg=sac_cfg, pretrain_cfg=pcfg, mdp_cfg=mdp_cfg, env_info=env_info, meta=meta,
+                    agent=agent, state=state, trainer=trainer)
+
+
+def load_agent(directory: PathLike, seed_index: int = 0, *, step: Optional[int] = None,
+               mdp_cfg: Optional[mdp.MDPConfig] = None) -> sac.SACAgent:
+    """One seed's pretrained agent from a checkpoint, without env or training script; with
+    `mdp_cfg` the checkpoint's MDP is checked against it."""
+    r = restore(directory, step=step)
+    if mdp_cfg is not None:
+        check_mdp(r.mdp_cfg, mdp_cfg, r.path)
+    if not 0 <= seed_index < r.meta["num_seeds"]:
+        raise IndexError(f"seed_index {seed_index} out of range: checkpoint {r.path} has {r.meta['num_seeds']} seeds")
+    return r.agent_for_seed(seed_index)
+
+
+# ------------------------------------------------------------------------------------------------
+# Handoff to fine-tuning
+# ------------------------------------------------------------------------------------------------
+
+_NETWORK_FIELDS = ("obs_size", "action_size", "actor_hidden_sizes", "critic_hidden_sizes", "num_critics", "policy",
+                   "beta_param_min", "beta_param_scale", "tanh_gaussian_min_std")
+
+
+class Handoff(NamedTuple):
+    agent: sac.SACAgent
+    replay: Optional[Any]  # the carried replay (as given) or None
+
+
+def _is_sched(x):
+    return isinstance(x, optax.ScaleByScheduleState)
+
+
+def _schedule_count(opt_state):
+    counts = [s.count for s in jax.tree.leaves(opt_state, is_leaf=_is_sched) if _is_sched(s)]
+    return counts[0] if counts else None
+
+
+def _set_schedule_count(opt_state, count):
+    return jax.tree.map(lambda s: s._replace(count=jnp.asarray(count, s.count.dtype)) if _is_sched(s) else s,
+                        opt_state, is_leaf=_is_sched)
+
+
+def _raw_key(rng):
+    rng = jnp.asarray(rng) if not isinstance(rng, jax.Array) else rng
+    return jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
+
+
+def handoff(pretrained_agent: sac.SACAgent, keep_optimizer: bool = False, keep_lr_phase: bool = False, *,
+            cfg: Optional[sac.SACConfig] = None, rng: Optional[jax.Array] = None, replay=None,
+            carry_replay: bool = False) -> Handoff:
+    """Prepare one pretrained (unbatched) agent for fine-tuning.
+
+    Always carried: actor, critics, target critics, log_alpha. `cfg`: the fine-tuning SACConfig
+    (default: the pretrained one); its network fields must match.
+    * keep_optimizer=False: fresh Adam states (moments and counts zero) for actor, critics and
+      temperature; True: the pretrained ones.
+    * keep_lr_phase=False: the triangular LR starts again at lr_min (the schedule counts inside the
+      optimiser states set to 0) and the update counter `step` (which times the hard target
+      update) restarts at 0; True: both continue where pretraining left them (with fresh Adam
+      moments if keep_optimizer=False).
+    * rng: a new update rng (default: the pretrained agent's).
+    * replay is returned only if carry_replay=True (pass it, e.g. `Restored.replay_for_seed(i)` or
+      `replay_to_host(...)` of it); otherwise Handoff.replay is None.
+    """
+    if not isinstance(pretrained_agent, sac.SACAgent):
+        raise TypeError(f"handoff expects an SACAgent, got {type(pretrained_agent).__name__}")
+    if np.ndim(pretrained_agent.step) != 0:
+        raise ValueError("handoff expects ONE seed's agent (unbatched); use Restored.agent_for_seed(i) or select_seed")
+    old_cfg = pretrained_agent.cfg
+    cfg = old_cfg if cfg is None else cfg
+    diff = [f"{k}: {getattr(old_cfg, k)!r} != {getattr(cfg, k)!r}" for k in _NETWORK_FIELDS
+            if getattr(old_cfg, k) != getattr(cfg, k)]
+    if diff:
+        raise ValueError("fine-tuning SACConfig has different networks than the pretrained agent: " + "; ".join(diff))
+    if carry_replay and replay is None:
+        raise ValueError("carry_replay=True needs the replay buffer (replay=...)")
+    a = pretrained_agent
+    if keep_optimizer:
+        actor_opt, critic_opt, temp_opt = a.actor_opt_state, a.critic_opt_state, a.temp_opt_state
+    else:
+        opt = sac.make_optimizer(cfg)
+        actor_opt, critic_opt, temp_opt = opt.init(a.actor_params), opt.init(a.critic_params), opt.init(a.log_alpha)
+    opts = (actor_opt, critic_opt, temp_opt)
+    if keep_lr_phase:
+        if not keep_optimizer:  # fresh moments, but the schedule continues at the pretrained phase
+            olds = (a.actor_opt_state, a.critic_opt_state, a.temp_opt_state)
+            opts = tuple(_set_schedule_count(n, _schedule_count(o)) for n, o in zip(opts, olds))
+        step = a.step
+    else:
+        opts = tuple(_set_schedule_count(o, 0) for o in opts)
+        step = jnp.zeros_like(a.step)
+    new_rng = a.rng if rng is None else _raw_key(rng)
+    agent = sac.SACAgent(
+        actor_params=a.actor_params, critic_params=a.critic_params, target_critic_params=a.target_critic_params,
+        actor_opt_state=opts[0], critic_opt_state=opts[1], temp_opt_state=opts[2], log_alpha=a.log_alpha,
+        rng=new_rng, step=step, cfg=cfg)
+    return Handoff(agent=agent, replay=replay if carry_replay else None)
+
+
+def replay_to_host(buf: ReplayBuffer) -> HostReplay:
+    """One seed's device ReplayBuffer as the online loop's numpy HostReplay (same slots)."""
+    data = jax.device_get(buf.data)
+    obs = np.asarray(data.obs)
+    if obs.ndim != 2:
+        raise ValueError("replay_to_host expects ONE seed's buffer (data.obs of shape (capacity, obs_size))")
+    host = HostReplay(buf.capacity, obs.shape[1], np.asarray(data.action_u).shape[1])
+    for name in HostReplay._FIELDS:
+        host.data[name][...] = np.asarray(getattr(data, name), np.float32)
+    host.insert_pos, host.size = int(buf.insert_pos), int(buf.size)
+    return host
