@@ -514,3 +514,44 @@ def reward(
         r = r - cfg.action_cost * jnp.mean(jnp.abs(_f(a_applied)) / a_max(cfg))
     metrics = {"e_q": e_q, "e_v": e_v, "r_q": r_q, "r_v": r_v, "abs_err_q": jnp.abs(dq), "abs_err_v": jnp.abs(dv)}
     return r, metrics
+
+
+# ----------------------------------------------------------------------------------------------
+# After the physics: reward, safety flags, next state (shared by every env backend)
+# ----------------------------------------------------------------------------------------------
+
+ABORT_NONE, ABORT_PATH, ABORT_LIMIT, ABORT_NONFINITE = 0, 1, 2, 3
+
+
+def post_physics(cfg: MDPConfig, hist: History, t, q_ref, qd_ref, length, q, qd, q_true, finite, q_f,
+                 a_applied, info, path_tolerance: float, limit_margin=None):
+    """Everything an env does after its physics produced the reading for point t+1.
+
+    q, qd: encoder reading (noisy); q_true: the true link angles the safety layer monitors;
+    finite: whether the physics state is finite; q_f: the commanded (corrected) point.
+    Aborts (terminal, no bootstrap) on non-finite state, |q_true - q_f| > path_tolerance, or a
+    joint beyond its limits by more than `limit_margin` (None: no limit check); `truncated` marks
+    the trajectory's end (bootstrapped). Returns (hist, obs, reward, terminal, truncated, metrics)."""
+    _, p_r1, _ = reference_window(q_ref, qd_ref, length, t)
+    r, rm = reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
+    path = jnp.any(jnp.abs(q_true - q_f) > path_tolerance)
+    if limit_margin is None:
+        limit = jnp.bool_(False)
+    else:
+        lo, hi = _f(cfg.q_lower), _f(cfg.q_upper)
+        limit = jnp.any((q_true < lo - limit_margin) | (q_true > hi + limit_margin))
+    reason = jnp.where(~finite, ABORT_NONFINITE,
+                       jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, ABORT_NONE))).astype(jnp.int32)
+    terminal = reason > 0
+    t1 = t + 1
+    truncated = (t1 >= length - 1) & ~terminal
+    # keep the state finite after a divergence (the episode is over anyway)
+    q = jnp.where(finite, q, hist.p_o[2, :7])
+    qd = jnp.where(finite, qd, hist.p_o[2, 7:])
+    r = jnp.where(finite, r, 0.0).astype(jnp.float32)
+    hist = history_push(hist, jnp.concatenate([q, qd]), a_applied)
+    obs = make_obs(cfg, hist, *reference_window(q_ref, qd_ref, length, t1))
+    clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
+    metrics = {"e_q": rm["e_q"], "e_v": rm["e_v"], "abs_err_q": rm["abs_err_q"], "abs_err_v": rm["abs_err_v"],
+               "abort_reason": reason, "clipped": clipped}
+    return hist, obs, r, terminal, truncated, metrics

@@ -30,7 +30,7 @@ from srcp_jax import baxter_facts as bf
 from srcp_jax import coarse_sim as cs
 from srcp_jax import mdp
 
-ABORT_NONE, ABORT_PATH, ABORT_LIMIT, ABORT_NONFINITE = 0, 1, 2, 3  # same codes as the MJX env
+from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (shared codes)
 
 
 @flax.struct.dataclass
@@ -126,28 +126,15 @@ class LearnedEnv:
         p_next = self.model.predict(jnp.concatenate([state.q, state.qd]), jnp.concatenate([q_f, qd_f]))
         q_true, qd_true = p_next[:7], p_next[7:]
         q, qd = self._encoders(k_obs, q_true, qd_true)
-        r, rm = mdp.reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
         finite = jnp.all(jnp.isfinite(p_next))
-        path = jnp.any(jnp.abs(q_true - q_f) > self.path_tolerance)
-        lo, hi = jnp.asarray(bf.Q_LOWER, jnp.float32), jnp.asarray(bf.Q_UPPER, jnp.float32)
-        limit = jnp.any((q_true < lo - self.limit_margin) | (q_true > hi + self.limit_margin))
-        reason = jnp.where(~finite, ABORT_NONFINITE,
-                           jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, ABORT_NONE))).astype(jnp.int32)
-        terminal = reason > 0
+        hist, obs, r, terminal, truncated, metrics = mdp.post_physics(
+            cfg, state.hist, t, self.bank_q[state.traj], self.bank_qd[state.traj], self.bank_len[state.traj],
+            q, qd, q_true, finite, q_f, a_applied, info, self.path_tolerance, self.limit_margin)
         t1 = t + 1
-        truncated = (t1 >= self.bank_len[state.traj] - 1) & ~terminal
-        q = jnp.where(finite, q, state.hist.p_o[2, :7])
-        qd = jnp.where(finite, qd, state.hist.p_o[2, 7:])
         q_true = jnp.where(finite, q_true, state.q)
         qd_true = jnp.where(finite, qd_true, state.qd)
-        r = jnp.where(finite, r, 0.0)
-        hist = mdp.history_push(state.hist, jnp.concatenate([q, qd]), a_applied)
-        obs = mdp.make_obs(cfg, hist, *self._ref(state.traj, t1))
-        clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
-        metrics = {"e_q": rm["e_q"], "e_v": rm["e_v"], "abs_err_q": rm["abs_err_q"], "abs_err_v": rm["abs_err_v"],
-                   "abort_reason": reason, "clipped": clipped}
         return state.replace(q=q_true, qd=qd_true, carry=carry, hist=hist, t=t1, obs=obs,
-                             reward=r.astype(jnp.float32), terminal=terminal, truncated=truncated,
+                             reward=r, terminal=terminal, truncated=truncated,
                              metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: LearnedEnvState, u: jnp.ndarray):

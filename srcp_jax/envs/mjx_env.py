@@ -31,7 +31,7 @@ from srcp_jax import controller as ctl
 from srcp_jax import mdp
 from srcp_jax import model as model_lib
 
-ABORT_NONE, ABORT_PATH, ABORT_LIMIT, ABORT_NONFINITE = 0, 1, 2, 3
+from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: E402,F401
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,30 +269,12 @@ class MJXEnv:
         d = self.physics_segment(m, state.data, state.phys, state.seg, seg, k_phys)
         q_true, qd_true = self._read(d)
         q, qd = self._encoders(k_obs, state.phys, q_true, qd_true)
-        r, rm = mdp.reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        path = jnp.any(jnp.abs(q_true - q_f) > self.path_tolerance)
-        lo, hi = jnp.asarray(bf.Q_LOWER), jnp.asarray(bf.Q_UPPER)
-        limit = jnp.any((q_true < lo - self.limit_margin) | (q_true > hi + self.limit_margin))
-        # astype: the Python-int branches make `reason` (and so `terminal`) weakly typed, which differs from
-        # reset's strong jnp.bool_ and made a jitted step retrace on its second call.
-        reason = jnp.where(~finite, ABORT_NONFINITE,
-                           jnp.where(path, ABORT_PATH, jnp.where(limit, ABORT_LIMIT, 0))).astype(jnp.int32)
-        terminal = reason > 0
+        hist, obs, r, terminal, truncated, metrics = mdp.post_physics(
+            cfg, state.hist, t, self.bank_q[state.traj], self.bank_qd[state.traj], self.bank_len[state.traj],
+            q, qd, q_true, finite, q_f, a_applied, info, self.path_tolerance, self.limit_margin)
         t1 = t + 1
-        L = self.bank_len[state.traj]
-        truncated = (t1 >= L - 1) & ~terminal
-        # keep the state finite after a divergence (the episode is over anyway)
-        q = jnp.where(finite, q, state.hist.p_o[2, :7])
-        qd = jnp.where(finite, qd, state.hist.p_o[2, 7:])
-        r = jnp.where(finite, r, 0.0)
-        hist = mdp.history_push(state.hist, jnp.concatenate([q, qd]), a_applied)
-        p_r_t, p_r_n1, p_r_n2 = self._ref(state.traj, t1)
-        obs = mdp.make_obs(cfg, hist, p_r_t, p_r_n1, p_r_n2)
-        clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
-        metrics = {"e_q": rm["e_q"], "e_v": rm["e_v"], "abs_err_q": rm["abs_err_q"], "abs_err_v": rm["abs_err_v"],
-                   "abort_reason": reason.astype(jnp.int32), "clipped": clipped}
-        return state.replace(data=d, seg=seg, carry=carry, hist=hist, t=t1, obs=obs, reward=r.astype(jnp.float32),
+        return state.replace(data=d, seg=seg, carry=carry, hist=hist, t=t1, obs=obs, reward=r,
                              terminal=terminal, truncated=truncated, metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: EnvState, u: jnp.ndarray):
