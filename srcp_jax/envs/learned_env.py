@@ -29,6 +29,7 @@ import numpy as np
 from srcp_jax import baxter_facts as bf
 from srcp_jax import coarse_sim as cs
 from srcp_jax import mdp
+from srcp_jax.envs import autoreset as _autoreset
 
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (shared codes)
 
@@ -138,11 +139,5 @@ class LearnedEnv:
                              metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: LearnedEnvState, u: jnp.ndarray):
-        """step, then reset (fresh trajectory) where the episode ended. Returns (transition_state,
-        next_state), exactly as `MJXEnv.step_autoreset`."""
-        nxt = self.step(state, u)
-        done = nxt.terminal | nxt.truncated
-        rng, k = jax.random.split(nxt.rng)
-        fresh = self.reset(k)
-        cont = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt.replace(rng=rng))
-        return nxt, cont
+        """step, then reset with a fresh trajectory where the episode ended (envs/autoreset.py)."""
+        return _autoreset.step_autoreset(self, state, u)

@@ -29,6 +29,7 @@ from mujoco import mjx
 from srcp_jax import baxter_facts as bf
 from srcp_jax import controller as ctl
 from srcp_jax import mdp
+from srcp_jax.envs import autoreset as _autoreset
 from srcp_jax import model as model_lib
 
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: E402,F401
@@ -278,12 +279,5 @@ class MJXEnv:
                              terminal=terminal, truncated=truncated, metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: EnvState, u: jnp.ndarray):
-        """step, then reset (fresh trajectory) where the episode ended. Returns (transition_state,
-        next_state): the first holds obs/reward/flags of the finished step, the second the state
-        to continue from."""
-        nxt = self.step(state, u)
-        done = nxt.terminal | nxt.truncated
-        rng, k = jax.random.split(nxt.rng)
-        fresh = self.reset(k)
-        cont = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt.replace(rng=rng))
-        return nxt, cont
+        """step, then reset with a fresh trajectory where the episode ended (envs/autoreset.py)."""
+        return _autoreset.step_autoreset(self, state, u)
