@@ -127,8 +127,8 @@ class MDPConfig:
     # `MDPConfig.with_error_stats(mu_q, sd_q, mu_v, sd_v)`.
     # μ+3σ of the vendor baseline's |Δq|, |Δq̇| on 100 TRAINING trajectories, default hidden seed:
     # `python experiments/baseline_stats.py` -> results/baseline_error_stats.json (rounded to 1e-4).
-    err_q_scale: tuple[float, ...] = (0.0800, 0.0337, 0.0293, 0.0220, 0.0170, 0.0153, 0.0135)
-    err_v_scale: tuple[float, ...] = (0.1816, 0.0522, 0.0615, 0.0395, 0.0335, 0.0444, 0.0256)
+    err_q_scale: tuple[float, ...] = (0.0830, 0.0341, 0.0299, 0.0222, 0.0171, 0.0153, 0.0135)
+    err_v_scale: tuple[float, ...] = (0.2023, 0.0665, 0.0737, 0.0470, 0.0380, 0.0301, 0.0270)
     # Every scaled state term is clipped to [-obs_clip, obs_clip] (1.0: the paper's [-1, 1]).
     obs_clip: float = 1.0
     omega: float = 0.75
