@@ -114,14 +114,8 @@ def segment_reference(cfg: ControllerConfig, prev_seg, seg, latency_steps: int =
 
 def s1_spring_estimate(cfg: ControllerConfig, q, xp=np):
     """Vendor's estimate of the assist-spring torque on each joint (only S1 non-zero)."""
-    tau = -cfg.s1_spring_est_k * (q[..., 1] - cfg.s1_spring_est_ref)
-    return xp.zeros_like(q).at[..., 1].set(tau) if xp is not np else _set_s1(q, tau)
-
-
-def _set_s1(q, tau):
-    out = np.zeros_like(q)
-    out[..., 1] = tau
-    return out
+    s1 = xp.asarray([0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    return s1 * (-cfg.s1_spring_est_k * (q[..., 1:2] - cfg.s1_spring_est_ref))
 
 
 def feedback_torque(cfg: ControllerConfig, ff, q_i, qd_i, q, qd, xp=np):

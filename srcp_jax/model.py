@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional
 
 import mujoco
 import numpy as np
@@ -387,8 +387,6 @@ def make_collision_checker(params: Optional[ArmParams] = None, margin: float = 0
     """Returns f(q (T,7)) -> (T,) bool: True where the arm collides with itself, the torso,
     the pedestal or the table (capsule/box geometry; adjacent links excluded)."""
     params = params or ArmParams()
-    m = load_model_from_xml(build_nominal_mjcf(params).replace('contact="disable" ', ""), "collision model")
-    # nominal model has contacts disabled in geoms; rebuild with contacts on:
     m = load_model_from_xml(_build(ArmParams(gripper=params.gripper), flexible=False, construction="rotor",
                                    contacts=True, name="baxter_collision"), "collision model")
     if margin:

@@ -174,7 +174,7 @@ class RealRobot:
         # static equilibrium: motors pre-deflected by the gravity load the springs must carry.
         d.qpos[:] = model_lib.static_equilibrium(m, self._idx, q0, np.zeros(7))
         mujoco.mj_forward(m, d)
-        grav = d.qfrc_bias[self._idx.link_dof] - d.qfrc_passive[self._idx.link_dof] * 0.0
+        grav = d.qfrc_bias[self._idx.link_dof]
         # link-side gravity minus the S1 assist spring's help is what the SEA carries
         spring = np.zeros(7)
         if not self._idx.serial:

@@ -29,10 +29,9 @@ from mujoco import mjx
 from srcp_jax import baxter_facts as bf
 from srcp_jax import controller as ctl
 from srcp_jax import mdp
-from srcp_jax.envs import autoreset as _autoreset
 from srcp_jax import model as model_lib
-
-from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: E402,F401
+from srcp_jax.envs import autoreset as _autoreset
+from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (re-exported codes)
 
 
 @dataclasses.dataclass(frozen=True)
