@@ -29,7 +29,7 @@ import numpy as np
 from srcp_jax import baxter_facts as bf
 from srcp_jax import coarse_sim as cs
 from srcp_jax import mdp
-from srcp_jax.envs import autoreset as _autoreset
+from srcp_jax.envs import common as _common
 
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (shared codes)
 
@@ -60,22 +60,14 @@ class LearnedEnv:
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(), path_tolerance: float = 0.35,
                  limit_margin: float = 0.02, settle_steps: int = 6, obs_noise_q: float = 0.0,
                  obs_noise_qd: float = 0.0):
-        bank_q = np.asarray(bank_q, np.float32)
-        if bank_q.ndim != 3 or bank_q.shape[-1] != 7 or bank_qd is None or np.shape(bank_qd) != bank_q.shape:
-            raise ValueError(f"trajectory bank must be (N, T, 7) positions and velocities, got {bank_q.shape}")
-        bank_len = np.asarray(bank_len, np.int32)
-        if bank_len.shape != (bank_q.shape[0],) or bank_len.min() < 3 or bank_len.max() > bank_q.shape[1]:
-            raise ValueError("bank_len must be (N,) with 3 <= length <= T_max")
         if settle_steps < 0:
             raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
         self.model, self.mdp_cfg = model, mdp_cfg
         self.path_tolerance, self.limit_margin = float(path_tolerance), float(limit_margin)
         self.settle_steps = int(settle_steps)
         self.obs_noise_q, self.obs_noise_qd = float(obs_noise_q), float(obs_noise_qd)
-        self.bank_q = jnp.asarray(bank_q)
-        self.bank_qd = jnp.asarray(np.asarray(bank_qd, np.float32))
-        self.bank_len = jnp.asarray(bank_len)
-        self.num_traj = int(bank_q.shape[0])
+        self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
+        self.num_traj = int(self.bank_q.shape[0])
 
     @classmethod
     def from_trajectory_set(cls, model: cs.CoarseSim, ts, **kw) -> "LearnedEnv":
@@ -139,5 +131,5 @@ class LearnedEnv:
                              metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: LearnedEnvState, u: jnp.ndarray):
-        """step, then reset with a fresh trajectory where the episode ended (envs/autoreset.py)."""
-        return _autoreset.step_autoreset(self, state, u)
+        """step, then reset with a fresh trajectory where the episode ended (envs/common.py)."""
+        return _common.step_autoreset(self, state, u)

@@ -30,7 +30,7 @@ from srcp_jax import baxter_facts as bf
 from srcp_jax import controller as ctl
 from srcp_jax import mdp
 from srcp_jax import model as model_lib
-from srcp_jax.envs import autoreset as _autoreset
+from srcp_jax.envs import common as _common
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (re-exported codes)
 
 
@@ -104,9 +104,6 @@ class MJXEnv:
                  construction: str = "rotor", ff_batch: Optional[str] = None):
         if ctl_cfg.kind != "id":
             raise ValueError("the MJX env runs the vendor ID controller (kind='id')")
-        bank_q = np.asarray(bank_q, np.float32)
-        if bank_q.ndim != 3 or bank_q.shape[-1] != 7 or bank_qd is None or np.shape(bank_qd) != bank_q.shape:
-            raise ValueError(f"trajectory bank must be (N, T, 7) positions and velocities, got {bank_q.shape}")
         self.mdp_cfg, self.ctl_cfg, self.params, self.dr = mdp_cfg, ctl_cfg, params, randomization
         if ff_batch is None:
             ff_batch = "map" if jax.default_backend() == "cpu" else "vmap"
@@ -121,10 +118,8 @@ class MJXEnv:
         self.mx = mjx.put_model(self.m_cpu)
         self.nom_cpu = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(params))
         self.nx = mjx.put_model(self.nom_cpu)
-        self.bank_q = jnp.asarray(bank_q)
-        self.bank_qd = jnp.asarray(np.asarray(bank_qd, np.float32))
-        self.bank_len = jnp.asarray(np.asarray(bank_len, np.int32))
-        self.num_traj = int(bank_q.shape[0])
+        self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
+        self.num_traj = int(self.bank_q.shape[0])
         self.link_qpos = jnp.asarray(self.idx.link_qpos)
         self.link_dof = jnp.asarray(self.idx.link_dof)
         self.motor_qpos = jnp.asarray(self.idx.motor_qpos)
@@ -278,5 +273,5 @@ class MJXEnv:
                              terminal=terminal, truncated=truncated, metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: EnvState, u: jnp.ndarray):
-        """step, then reset with a fresh trajectory where the episode ended (envs/autoreset.py)."""
-        return _autoreset.step_autoreset(self, state, u)
+        """step, then reset with a fresh trajectory where the episode ended (envs/common.py)."""
+        return _common.step_autoreset(self, state, u)

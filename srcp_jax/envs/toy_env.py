@@ -38,7 +38,7 @@ import numpy as np
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import mdp
-from srcp_jax.envs import autoreset as _autoreset
+from srcp_jax.envs import common as _common
 
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (shared codes)
 
@@ -95,17 +95,9 @@ class ToyEnv:
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),
                  dynamics: ToyDynamicsConfig = ToyDynamicsConfig(),
                  path_tolerance: float = 0.35):
-        bank_q = np.asarray(bank_q, np.float32)
-        if bank_q.ndim != 3 or bank_q.shape[-1] != 7 or bank_qd is None or np.shape(bank_qd) != bank_q.shape:
-            raise ValueError(f"trajectory bank must be (N, T, 7) positions and velocities, got {bank_q.shape}")
-        bank_len = np.asarray(bank_len, np.int32)
-        if bank_len.shape != (bank_q.shape[0],) or bank_len.min() < 3 or bank_len.max() > bank_q.shape[1]:
-            raise ValueError("bank_len must be (N,) with 3 <= length <= T_max")
         self.mdp_cfg, self.dynamics, self.path_tolerance = mdp_cfg, dynamics, float(path_tolerance)
-        self.bank_q = jnp.asarray(bank_q)
-        self.bank_qd = jnp.asarray(np.asarray(bank_qd, np.float32))
-        self.bank_len = jnp.asarray(bank_len)
-        self.num_traj = int(bank_q.shape[0])
+        self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
+        self.num_traj = int(self.bank_q.shape[0])
         k = np.asarray(dynamics.lag, np.float32)
         self._k = jnp.asarray(k)
         self._c = jnp.asarray(dynamics.feedforward * (1.0 - k), jnp.float32)
@@ -173,8 +165,8 @@ class ToyEnv:
                              metrics=metrics, rng=rng)
 
     def step_autoreset(self, state: ToyEnvState, u: jnp.ndarray):
-        """step, then reset with a fresh trajectory where the episode ended (envs/autoreset.py)."""
-        return _autoreset.step_autoreset(self, state, u)
+        """step, then reset with a fresh trajectory where the episode ended (envs/common.py)."""
+        return _common.step_autoreset(self, state, u)
 
 
 # ----------------------------------------------------------------------------------------------
