@@ -162,7 +162,9 @@ def build_envs(env_info: dict):
         eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
         dr = RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
         env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr)
-        eval_env = MJXEnv(eval_set.q, eval_set.qd, eval_set.lengths, mdp_cfg=mdp_cfg, randomization=dr)
+        # evaluation always on the NOMINAL model (randomisation off), whatever the training env does
+        eval_env = MJXEnv(eval_set.q, eval_set.qd, eval_set.lengths, mdp_cfg=mdp_cfg,
+                          randomization=RandomizationConfig(enabled=False))
         return env, eval_env
     raise ValueError(f"unknown env kind {kind!r}")
 

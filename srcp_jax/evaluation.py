@@ -105,6 +105,39 @@ def episode_errors(log: EpisodeLog, ee: Optional[EEKinematics] = None) -> dict:
     return out
 
 
+def smoothness(log: EpisodeLog, u: Optional[np.ndarray] = None, a_applied: Optional[np.ndarray] = None,
+               a_max: Optional[np.ndarray] = None, clipped: Optional[np.ndarray] = None, dt: float = 0.05,
+               bound_tol: float = 0.01) -> dict:
+    """Smoothness and safety of the commanded (corrected) reference of one episode.
+
+    jerk_rms: RMS over joints and points of the third finite difference of q_cmd at 20 Hz,
+    Δ³q_cmd / dt³ (rad/s³); jerk_ref_rms: the same of the uncorrected reference (the baseline
+    commands the reference itself, so the two are equal there); max_correction_rad:
+    max |q_cmd - q_ref|; fraction_at_bound: fraction of raw action components u within bound_tol
+    of 0 or 1 (bang-bang); fraction_applied_at_bound: fraction of filtered corrections at
+    >= (1 - bound_tol) a_max; fraction_clipped: mean fraction of the 14 dims a limit clip changed."""
+    n = int(log.n_reached)
+    out = {}
+    qc, qr = log.q_cmd[:n], log.q_ref[:n]
+    if n >= 4:
+        out["jerk_rms"] = float(np.sqrt(np.mean((np.diff(qc, 3, axis=0) / dt ** 3) ** 2)))
+        out["jerk_ref_rms"] = float(np.sqrt(np.mean((np.diff(qr, 3, axis=0) / dt ** 3) ** 2)))
+    else:
+        out["jerk_rms"] = out["jerk_ref_rms"] = float("nan")
+    out["max_correction_rad"] = float(np.max(np.abs(qc[1:] - qr[1:]))) if n > 1 else 0.0
+    if u is not None:
+        u = np.asarray(u)
+        out["fraction_at_bound"] = float(np.mean((u <= bound_tol) | (u >= 1.0 - bound_tol))) if u.size else float("nan")
+    if a_applied is not None and a_max is not None:
+        a = np.asarray(a_applied)
+        out["fraction_applied_at_bound"] = (float(np.mean(np.abs(a) >= (1.0 - bound_tol) * np.asarray(a_max)))
+                                            if a.size else float("nan"))
+    if clipped is not None:
+        c = np.asarray(clipped)
+        out["fraction_clipped"] = float(c.mean()) if c.size else float("nan")
+    return out
+
+
 def summarize(per_traj: list[dict]) -> dict:
     """Table I / II statistics across trajectories."""
     je = np.stack([p["joint_err"] for p in per_traj])  # (N, 7)
