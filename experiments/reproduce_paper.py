@@ -1,0 +1,533 @@
+"""Reproduce the paper end to end on the CPU real robot: Tables I-II, Fig. 3, Fig. 4, time to 2x.
+
+    python experiments/reproduce_paper.py --preset quick            # ~15 min on a 2-core CPU, 1 seed
+    python experiments/reproduce_paper.py --preset full --jobs 9    # 3 seeds x 3 methods x 1000 trajectories
+
+Pipeline (each step is an existing experiment script, run as a subprocess; steps whose outputs
+already exist in --out are reused, so a killed reproduction is resumed by running it again):
+  1. informed initialisation (method 'informed'): record real-robot data under the baseline with
+     random bounded corrections (record_dynamics_data.py), fit the neural coarse simulator
+     (fit_dynamics.py), pretrain in it with the paper's protocol (online.py --robot learned: one
+     episode per trajectory, replay ratio 1). --coarse-sim / --informed-checkpoint reuse artefacts.
+  2. online fine-tuning on the real robot (online.py), per method and seed, as parallel processes
+     (--jobs): 'random' (SRCP), 'informed' (SRCP+InformedInit), 'mjx' (SRCP+MJX-pretrained, only
+     with --mjx-checkpoint, e.g. a GPU pretraining checkpoint).
+  3. evaluation of the final policies' MODE and of the baselines (ID, position PD, velocity PD) on
+     the unseen test set, without and with the 0.9 kg payload; the ILC baseline (privileged: it
+     practises on the test trajectory) is taken from --ilc-json (experiments/ilc_baseline.py).
+  4. tables (markdown + JSON), smoothness / safety, Fig. 3, Fig. 4 curves, summary.json.
+
+Across seeds: the mean of the per-seed means with a t-based 95% CI (n seeds), and the pooled SD
+across trajectories. Nothing is tuned on the test set; training uses the 'train' standard sets,
+periodic evaluation the 'validation' set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import time
+
+_T0 = time.perf_counter()
+
+import numpy as np  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from srcp_jax import provenance  # noqa: E402
+
+PRESETS = {
+    # quick: the whole pipeline on a 2-core CPU in about 15 minutes (1 seed, fewer trajectories)
+    "quick": dict(seeds=1, episodes=120, methods="random,informed", test_n=30, record_n=60, fit_epochs=600,
+                  ii_episodes=150, eval_every=40, eval_trajectories=5, jobs=2),
+    # full: the paper's protocol (3 seeds, 1000 real trajectories, 100 test trajectories)
+    "full": dict(seeds=3, episodes=1000, methods="random,informed,mjx", test_n=100, record_n=200,
+                 fit_epochs=3000, ii_episodes=500, eval_every=50, eval_trajectories=10, jobs=9),
+}
+PAYLOADS = (0.0, 0.9)
+LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+MJX-pretrained"}
+
+
+def _run(cmd, log_path, desc):
+    """Run one pipeline step as a subprocess (output to log_path); raise with the log's tail on failure."""
+    t0 = time.perf_counter()
+    with open(log_path, "w") as fh:
+        rc = subprocess.run([sys.executable] + cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT,
+                            env=dict(os.environ, PYTHONPATH=ROOT)).returncode
+    if rc != 0:
+        with open(log_path) as fh:
+            tail = fh.read()[-3000:]
+        raise RuntimeError(f"{desc} failed (exit {rc}); log {log_path}:\n{tail}")
+    return time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------------------------------------
+# Evaluation workers (separate processes: spawn, so each has its own JAX runtime)
+# ------------------------------------------------------------------------------------------------
+
+
+def eval_worker(spec: dict) -> dict:
+    """Evaluate one controller (baseline kind or policy checkpoint) on the test set at one payload."""
+    import jax
+
+    from srcp_jax import controller as ctl
+    from srcp_jax import evaluation as ev
+    from srcp_jax import mdp
+    from srcp_jax import policy as policy_lib
+    from srcp_jax import trajectories as trj
+    from srcp_jax.real_robot import RealRobot
+    from srcp_jax.training import online
+
+    test = trj.standard_set("test", cache_dir=spec["cache_dir"])  # the 100-trajectory test set; first n used
+    robot = RealRobot(hidden_seed=spec["hidden_seed"], payload_kg=spec["payload"],
+                      controller=ctl.ControllerConfig(kind=spec.get("controller", "id")))
+    ee = ev.EEKinematics()
+    step_fn = None
+    if spec.get("policy"):
+        agent, mdp_cfg = policy_lib.load_agent_any(spec["policy"])
+        step_fn = policy_lib.make_policy_step(agent.cfg, mdp_cfg, True)
+        am = np.asarray(mdp.a_max(mdp_cfg))
+    per, sm, lat, keep = [], [], [], {}
+    t0 = time.perf_counter()
+    for i in range(min(spec["n"], len(test.lengths))):
+        L = int(test.lengths[i])
+        q, qd = test.q[i, :L], test.qd[i, :L]
+        if step_fn is None:
+            log = ev.run_reference(robot, q, qd, None)
+            s = ev.smoothness(log)
+        else:
+            res = online.run_episode(robot, step_fn, mdp_cfg, agent.actor_params, q, qd, jax.random.PRNGKey(0))
+            log = res.log
+            s = ev.smoothness(log, u=res.u, a_applied=res.a_applied, a_max=am, clipped=res.clipped)
+            lat.extend((res.latencies_s[1:] * 1e3).tolist())
+        e = ev.episode_errors(log, ee)
+        per.append(e)
+        sm.append(s)
+        if i == spec.get("plot_index", 0):
+            keep = {"q_ref": log.q_ref.tolist(), "q_obs": log.q_obs.tolist(), "q_cmd": log.q_cmd.tolist(),
+                    "ee_ref": ee(log.q_ref).tolist(), "ee_obs": ee(log.q_obs[: log.n_reached]).tolist()}
+    summ = ev.summarize(per)
+    summ["smoothness"] = {k: float(np.nanmean([x.get(k, np.nan) for x in sm])) for k in sm[0]}
+    summ["per_trajectory_sum_error_1e-2rad"] = [float(np.sum(p["joint_err"]) * 100) for p in per]
+    summ["per_trajectory_ee_error_cm"] = [float(p["ee_err"] * 100) for p in per]
+    summ["per_trajectory_joint_error_1e-2rad"] = [(np.asarray(p["joint_err"]) * 100).tolist() for p in per]
+    if lat:
+        summ["inference_latency_ms"] = {"mean": float(np.mean(lat)), "sd": float(np.std(lat)),
+                                        "p99": float(np.percentile(lat, 99))}
+    summ["plot_log"] = keep
+    summ["wallclock_s"] = time.perf_counter() - t0
+    summ["spec"] = spec
+    return summ
+
+
+# ------------------------------------------------------------------------------------------------
+# Statistics
+# ------------------------------------------------------------------------------------------------
+
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def across_seeds(values) -> dict:
+    """Mean of per-seed values with a t-based 95% CI half-width (None for one seed)."""
+    v = np.asarray(values, np.float64)
+    n = v.size
+    mean = float(v.mean())
+    if n < 2:
+        return {"mean": mean, "ci95": None, "n_seeds": n}
+    half = T975.get(n - 1, 1.96) * float(v.std(ddof=1)) / np.sqrt(n)
+    return {"mean": mean, "ci95": half, "n_seeds": n, "per_seed": v.tolist()}
+
+
+def pooled(entries: list[dict]) -> dict:
+    """Table I/II columns over seeds: per-joint / Σ / EE mean of per-seed means, pooled SD across
+    trajectories (all seeds' trajectories together)."""
+    je = np.concatenate([np.asarray(e["per_trajectory_joint_error_1e-2rad"]) for e in entries])
+    s = np.concatenate([np.asarray(e["per_trajectory_sum_error_1e-2rad"]) for e in entries])
+    ee = np.concatenate([np.asarray(e["per_trajectory_ee_error_cm"]) for e in entries])
+    col = {
+        "per_joint_error_1e-2rad": np.mean([e["per_joint_error_1e-2rad"] for e in entries], 0).tolist(),
+        "per_joint_error_sd_1e-2rad": je.std(0, ddof=1).tolist(),
+        "sum_error_1e-2rad": float(np.mean([e["sum_error_1e-2rad"] for e in entries])),
+        "sum_error_sd_1e-2rad": float(s.std(ddof=1)),
+        "ee_error_cm": float(np.mean([e["ee_error_cm"] for e in entries])),
+        "ee_error_sd_cm": float(np.nanstd(ee, ddof=1)),
+        "sum_error_across_seeds": across_seeds([e["sum_error_1e-2rad"] for e in entries]),
+        "ee_error_across_seeds": across_seeds([e["ee_error_cm"] for e in entries]),
+        "aborts_per_100": 100.0 * sum(e["aborts"] for e in entries) / sum(e["n_trajectories"] for e in entries),
+        "smoothness": {k: float(np.mean([e["smoothness"][k] for e in entries])) for k in entries[0]["smoothness"]},
+    }
+    if all("inference_latency_ms" in e for e in entries):
+        col["inference_latency_ms_mean"] = float(np.mean([e["inference_latency_ms"]["mean"] for e in entries]))
+    return col
+
+
+# ------------------------------------------------------------------------------------------------
+# Figures
+# ------------------------------------------------------------------------------------------------
+
+
+def _curves(run_dirs: list[str], key: str, window: int = 10):
+    """(x, mean, ci) of a per-episode metric over seeds (moving mean over `window` episodes)."""
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    from online import read_metrics  # noqa: PLC0415
+
+    series = []
+    for d in run_dirs:
+        rows = read_metrics(d)
+        x = np.asarray([float(r[key]) for r in rows])
+        if x.size == 0:
+            continue
+        c = np.cumsum(np.insert(x, 0, 0.0))
+        k = np.arange(1, x.size + 1)
+        lo = np.maximum(0, k - window)
+        series.append((c[k] - c[lo]) / (k - lo))
+    if not series:
+        return None
+    n = min(s.size for s in series)
+    a = np.stack([s[:n] for s in series])
+    mean = a.mean(0)
+    ci = (T975.get(a.shape[0] - 1, 1.96) * a.std(0, ddof=1) / np.sqrt(a.shape[0])) if a.shape[0] > 1 else np.zeros(n)
+    return np.arange(1, n + 1), mean, ci
+
+
+def plot_fig4(out, runs: dict, ii_runs: list, baseline: dict):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    panels = [("reward_mean", "reward (learned sim)", ii_runs and {"informed-init (learned sim)": ii_runs}),
+              ("reward_mean", "reward (real robot)", runs),
+              ("sum_error_1e-2rad", "Σ joint pos. error, 1e-2 rad (real)", runs),
+              ("vel_error_sum", "Σ joint vel. error, rad/s (real)", runs)]
+    data = {}
+    for ax, (key, title, groups) in zip(axes, panels):
+        for name, dirs in (groups or {}).items():
+            c = _curves(dirs, key)
+            if c is None:
+                continue
+            x, m, ci = c
+            ax.plot(x, m, label=name)
+            ax.fill_between(x, m - ci, m + ci, alpha=0.25)
+            data.setdefault(title, {})[name] = {"x": x.tolist(), "mean": m.tolist(), "ci95": ci.tolist()}
+        if key == "sum_error_1e-2rad" and baseline.get("sum"):
+            ax.axhline(baseline["sum"], color="k", ls="--", label="baseline")
+            ax.axhline(baseline["sum"] / 2, color="gray", ls=":", label="baseline / 2")
+        if key == "vel_error_sum" and baseline.get("vel"):
+            ax.axhline(baseline["vel"], color="k", ls="--", label="baseline")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("training trajectories")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "fig4_learning_curves.png"), dpi=110)
+    plt.close(fig)
+    return data
+
+
+def plot_fig3(out, logs: dict, name="fig3_tracking.png"):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    base = logs["baseline"]
+    qr = np.asarray(base["q_ref"])
+    t = np.arange(qr.shape[0]) * 0.05
+    axes[0].plot(t, qr[:, 0], "k", label="reference")
+    for lab, lg in logs.items():
+        q = np.asarray(lg["q_obs"])
+        axes[0].plot(t[: q.shape[0]], q[:, 0], label=lab)
+        if lab != "baseline":
+            axes[0].plot(t, np.asarray(lg["q_cmd"])[:, 0], "--", label=f"{lab} corrected ref.")
+    axes[0].set_title("joint S0 (rad)")
+    axes[0].set_xlabel("s")
+    axes[0].legend(fontsize=7)
+    er = np.asarray(base["ee_ref"])
+    axes[1].plot(er[:, 0], er[:, 1], "k", label="reference")
+    for lab, lg in logs.items():
+        eo = np.asarray(lg["ee_obs"])
+        axes[1].plot(eo[:, 0], eo[:, 1], label=lab)
+        n = min(eo.shape[0], er.shape[0])
+        axes[2].plot(t[:n], np.linalg.norm(eo[:n] - er[:n], axis=1) * 100, label=lab)
+    axes[1].set_title("EE path (x-y, m)")
+    axes[1].axis("equal")
+    axes[1].legend(fontsize=7)
+    axes[2].set_title("EE error (cm)")
+    axes[2].set_xlabel("s")
+    axes[2].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, name), dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------------
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", choices=tuple(PRESETS), default="quick")
+    ap.add_argument("--out", default=None, help="tables, JSON, figures (default results/reproduction_<preset>)")
+    ap.add_argument("--runs-dir", default=None,
+                    help="online runs, recorded data, models, logs (large; default runs/reproduction_<preset>)")
+    ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--episodes", type=int, default=None, help="training trajectories on the real robot per run")
+    ap.add_argument("--methods", default=None, help="comma list of random, informed, mjx")
+    ap.add_argument("--test-n", type=int, default=None)
+    ap.add_argument("--record-n", type=int, default=None, help="real trajectories recorded for the coarse simulator")
+    ap.add_argument("--fit-epochs", type=int, default=None)
+    ap.add_argument("--ii-episodes", type=int, default=None, help="learned-simulator episodes (informed init)")
+    ap.add_argument("--eval-every", type=int, default=None)
+    ap.add_argument("--eval-trajectories", type=int, default=None)
+    ap.add_argument("--jobs", type=int, default=None, help="parallel processes")
+    ap.add_argument("--hidden-seed", type=int, default=0)
+    ap.add_argument("--extra-hidden-seed", type=int, default=None,
+                    help="also evaluate the final policies on this other hidden seed (generalisation)")
+    ap.add_argument("--coarse-sim", default=None, help="reuse a fitted coarse simulator (skip recording + fit)")
+    ap.add_argument("--informed-checkpoint", default=None, help="reuse an informed-init checkpoint")
+    ap.add_argument("--mjx-checkpoint", default=None, help="MJX-pretrained checkpoint (method 'mjx')")
+    ap.add_argument("--ilc-json", default="results/baseline_ilc/ilc_eval.json")
+    ap.add_argument("--online-arg", action="append", default=[], help="extra flag for every online.py run")
+    ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--no-tqdm", action="store_true")
+    return ap
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    cfg = dict(PRESETS[args.preset])
+    for k in cfg:
+        v = getattr(args, k, None)
+        if v is not None:
+            cfg[k] = v
+    methods = [m.strip() for m in str(cfg["methods"]).split(",") if m.strip()]
+    bad = [m for m in methods if m not in LABELS]
+    if bad:
+        ap.error(f"--methods: unknown {bad}; choose from {list(LABELS)}")
+    if "mjx" in methods and not args.mjx_checkpoint:
+        print("method 'mjx' skipped: no --mjx-checkpoint (pretrain on a GPU: experiments/gpu_pretrain.sh)")
+        methods.remove("mjx")
+    for k in ("seeds", "episodes", "test_n", "record_n", "fit_epochs", "ii_episodes", "jobs", "eval_trajectories"):
+        if int(cfg[k]) <= 0:
+            ap.error(f"--{k.replace('_', '-')} must be positive, got {cfg[k]}")
+    out = os.path.abspath(args.out or os.path.join(ROOT, "results", f"reproduction_{args.preset}"))
+    work = os.path.abspath(args.runs_dir or os.path.join(ROOT, "runs", f"reproduction_{args.preset}"))
+    os.makedirs(os.path.join(out, "eval"), exist_ok=True)
+    for d in ("logs", "runs"):
+        os.makedirs(os.path.join(work, d), exist_ok=True)
+    timings = {}
+    bar = None
+    if not args.no_tqdm:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=4, desc="reproduction", unit="stage")
+        except ImportError:
+            pass
+
+    def stage(msg):
+        (bar.write if bar else print)(f"[{time.perf_counter() - _T0:6.0f} s] {msg}")
+
+    # ---- 1. informed initialisation ---------------------------------------------------------------
+    ii_ckpts, ii_runs = {}, []
+    if "informed" in methods:
+        model = args.coarse_sim
+        if model is None and args.informed_checkpoint is None:
+            data = os.path.join(work, "data", "real_h0_p0.npz")
+            model = os.path.join(work, "models", "coarse_sim")
+            if not os.path.exists(data):
+                stage(f"recording {cfg['record_n']} real-robot trajectories for the coarse simulator")
+                timings["record_s"] = _run(["experiments/record_dynamics_data.py", "--n", str(cfg["record_n"]),
+                                            "--hidden-seed", str(args.hidden_seed), "--out", data,
+                                            "--cache-dir", args.cache_dir],
+                                           os.path.join(work, "logs", "record.log"), "recording")
+            if not os.path.exists(os.path.join(model, "config.json")):
+                stage("fitting the neural coarse simulator")
+                timings["fit_s"] = _run(["experiments/fit_dynamics.py", "--data", data, "--model-out", model,
+                                         "--out", os.path.join(out, "coarse_sim_neural.json"),
+                                         "--max-epochs", str(cfg["fit_epochs"])],
+                                        os.path.join(work, "logs", "fit.log"), "coarse-simulator fit")
+        for s in range(cfg["seeds"]):
+            if args.informed_checkpoint:
+                ii_ckpts[s] = args.informed_checkpoint
+                continue
+            rd = os.path.join(work, "runs", f"informed_init_s{s}")
+            ii_runs.append(rd)
+            ii_ckpts[s] = os.path.join(rd, "ckpt")
+            if os.path.exists(os.path.join(rd, "summary.json")):
+                continue
+            stage(f"informed initialisation in the learned simulator, seed {s} ({cfg['ii_episodes']} episodes)")
+            t = _run(["experiments/online.py", "--robot", "learned", "--learned-model", model, "--episodes",
+                      str(cfg["ii_episodes"]), "--seed", str(s), "--eval-every", "0", "--run-dir", rd, "--resume",
+                      "--no-tqdm", "--cache-dir", args.cache_dir],
+                     os.path.join(work, "logs", f"informed_init_s{s}.log"), "informed initialisation")
+            timings[f"informed_init_s{s}_s"] = t
+    if bar:
+        bar.update(1)
+
+    # ---- 2. online fine-tuning on the real robot --------------------------------------------------
+    jobs = []
+    for m in methods:
+        for s in range(cfg["seeds"]):
+            rd = os.path.join(work, "runs", f"{m}_s{s}")
+            cmd = ["experiments/online.py", "--episodes", str(cfg["episodes"]), "--seed", str(s),
+                   "--hidden-seed", str(args.hidden_seed), "--eval-every", str(cfg["eval_every"]),
+                   "--eval-trajectories", str(cfg["eval_trajectories"]), "--run-dir", rd, "--resume", "--no-tqdm",
+                   "--cache-dir", args.cache_dir] + list(args.online_arg)
+            if m == "informed":
+                cmd += ["--init", "checkpoint", "--init-checkpoint", ii_ckpts[s]]
+            elif m == "mjx":
+                cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
+                        "--init-seed-index", str(s)]
+            done = os.path.exists(os.path.join(rd, "summary.json")) and \
+                json.load(open(os.path.join(rd, "summary.json")))["episodes"] >= cfg["episodes"]
+            if not done:
+                jobs.append((m, s, cmd, os.path.join(work, "logs", f"online_{m}_s{s}.log")))
+    stage(f"online fine-tuning: {len(jobs)} runs of {cfg['episodes']} trajectories, {cfg['jobs']} in parallel")
+    with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as pool:
+        futs = {pool.submit(_run, cmd, log, f"online {m} seed {s}"): (m, s) for m, s, cmd, log in jobs}
+        for f in cf.as_completed(futs):
+            m, s = futs[f]
+            timings[f"online_{m}_s{s}_s"] = f.result()
+            stage(f"online {m} seed {s} done in {timings[f'online_{m}_s{s}_s']:.0f} s")
+    if bar:
+        bar.update(1)
+
+    # ---- 3. evaluation on the unseen test set ---------------------------------------------------
+    specs = []
+    hidden_seeds = [args.hidden_seed] + ([args.extra_hidden_seed] if args.extra_hidden_seed is not None else [])
+    for hs in hidden_seeds:
+        for p in PAYLOADS:
+            base = {"n": cfg["test_n"], "cache_dir": args.cache_dir, "hidden_seed": hs, "payload": p}
+            specs.append(dict(base, name=f"baseline_h{hs}_p{p:g}", controller="id"))
+            if hs == args.hidden_seed:
+                for kind in ("position_pd", "velocity_pd"):
+                    specs.append(dict(base, name=f"{kind}_h{hs}_p{p:g}", controller=kind))
+            for m in methods:
+                for s in range(cfg["seeds"]):
+                    specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}",
+                                      policy=os.path.join(work, "runs", f"{m}_s{s}", "ckpt")))
+    for sp in specs:  # a result is reused only for the same spec and the same final checkpoint
+        if sp.get("policy"):
+            sp["checkpoint_step"] = open(os.path.join(sp["policy"], "latest")).read().strip()
+
+    def _fresh(sp):
+        path = os.path.join(out, "eval", sp["name"] + ".json")
+        if not os.path.exists(path):
+            return False
+        return json.load(open(path)).get("spec") == sp
+
+    from srcp_jax import trajectories as trj
+
+    trj.standard_set("test", cache_dir=args.cache_dir)  # generate / cache once, before the workers
+    todo = [sp for sp in specs if not _fresh(sp)]
+    stage(f"evaluating {len(todo)} controller/payload combinations on {cfg['test_n']} test trajectories")
+    t_eval = time.perf_counter()
+    with cf.ProcessPoolExecutor(max_workers=cfg["jobs"], mp_context=mp.get_context("spawn")) as pool:
+        for sp, res in zip(todo, pool.map(eval_worker, todo)):
+            provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
+    timings["evaluation_s"] = time.perf_counter() - t_eval
+    evals = {sp["name"]: json.load(open(os.path.join(out, "eval", sp["name"] + ".json"))) for sp in specs}
+    if bar:
+        bar.update(1)
+
+    # ---- 4. tables, figures, summary ------------------------------------------------------------
+    hs = args.hidden_seed
+    ilc = None
+    if args.ilc_json and os.path.exists(os.path.join(ROOT, args.ilc_json)):
+        ilc = json.load(open(os.path.join(ROOT, args.ilc_json)))
+    from srcp_jax import evaluation as ev
+
+    tables, summary_methods = [], {}
+    for p in PAYLOADS:
+        cols = {"baseline (ID)": pooled([evals[f"baseline_h{hs}_p{p:g}"]]),
+                "position PD": pooled([evals[f"position_pd_h{hs}_p{p:g}"]]),
+                "velocity PD": pooled([evals[f"velocity_pd_h{hs}_p{p:g}"]])}
+        if ilc is not None:
+            for e in ilc.get("entries", []):
+                if abs(float(e.get("payload_kg", -1)) - p) < 1e-9:
+                    cols["ILC (privileged: practises on the test trajectory)"] = e
+        for m in methods:
+            cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in range(cfg["seeds"])])
+        base_sum, base_ee = cols["baseline (ID)"]["sum_error_1e-2rad"], cols["baseline (ID)"]["ee_error_cm"]
+        tables.append(f"### Payload {p:g} kg (hidden seed {hs}, {cfg['test_n']} test trajectories, "
+                      f"{cfg['seeds']} seed(s))\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
+                      + ev.format_table1(cols) + "\n\nTable II: EE position error, cm\n\n" + ev.format_table2(cols))
+        smooth = ["| controller | jerk RMS (rad/s³) | at bound | clipped | max |q_f − q_r| (rad) | aborts / 100 |",
+                  "|---|---|---|---|---|---|"]
+        for name, c in cols.items():
+            if "smoothness" not in c:
+                continue
+            sm = c["smoothness"]
+            smooth.append(f"| {name} | {sm.get('jerk_rms', float('nan')):.1f} | {sm.get('fraction_at_bound', float('nan')):.3f} | "
+                          f"{sm.get('fraction_clipped', float('nan')):.3f} | {sm.get('max_correction_rad', 0):.3f} | "
+                          f"{c.get('aborts_per_100', float('nan')):.1f} |")
+        tables.append("Smoothness and safety (commanded reference)\n\n" + "\n".join(smooth))
+        for m in methods:
+            c = cols[LABELS[m]]
+            runs = [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
+            sums = [json.load(open(os.path.join(r, "summary.json"))) for r in runs]
+            entry = summary_methods.setdefault(m, {"label": LABELS[m]})
+            entry[f"payload_{p:g}"] = {
+                "sum_error_1e-2rad": c["sum_error_across_seeds"], "ee_error_cm": c["ee_error_across_seeds"],
+                "improvement_x": base_sum / c["sum_error_1e-2rad"], "ee_improvement_x": base_ee / c["ee_error_cm"],
+                "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee,
+                "aborts_per_100": c["aborts_per_100"], "smoothness": c["smoothness"]}
+            entry["trajectories_to_2x"] = [x["trajectories_to_2x"] for x in sums]
+            entry["robot_minutes_to_2x"] = [x["robot_minutes_to_2x"] for x in sums]
+            entry["wallclock_s"] = [x["wallclock_s"] for x in sums]
+            entry["real_time_factor"] = [x["real_time_factor"] for x in sums]
+            entry["final_alpha"] = [x["final_alpha"] for x in sums]
+            entry["inference_latency_ms_mean"] = c.get("inference_latency_ms_mean")
+            if len(hidden_seeds) > 1:
+                hs2 = hidden_seeds[1]
+                b2 = evals[f"baseline_h{hs2}_p{p:g}"]["sum_error_1e-2rad"]
+                c2 = pooled([evals[f"{m}_s{s}_h{hs2}_p{p:g}"] for s in range(cfg["seeds"])])
+                entry[f"payload_{p:g}"]["other_hidden_seed"] = {"hidden_seed": hs2, "improvement_x": b2 / c2["sum_error_1e-2rad"],
+                                                                "sum_error_1e-2rad": c2["sum_error_1e-2rad"],
+                                                                "baseline_sum_error_1e-2rad": b2}
+    md = "\n\n".join(tables)
+    with open(os.path.join(out, "tables.md"), "w") as fh:
+        fh.write(md + "\n")
+    base_train = evals[f"baseline_h{hs}_p0"]
+    run_groups = {LABELS[m]: [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])] for m in methods}
+    curves = plot_fig4(out, run_groups, ii_runs,
+                       {"sum": base_train["sum_error_1e-2rad"], "vel": float(np.sum(base_train["per_joint_vel_error"]))})
+    logs = {"baseline": evals[f"baseline_h{hs}_p0"]["plot_log"]}
+    for m in methods:
+        logs[LABELS[m]] = evals[f"{m}_s0_h{hs}_p0"]["plot_log"]
+    plot_fig3(out, logs)
+    summary = {"preset": args.preset, "config": cfg, "methods": summary_methods, "timings_s": timings,
+               "wallclock_total_s": time.perf_counter() - _T0, "curves": curves,
+               **provenance.provenance({"preset": args.preset, **cfg, "hidden_seed": hs},
+                                       {"seeds": list(range(cfg["seeds"])), "hidden_seed": hs})}
+    provenance.write_json(os.path.join(out, "summary.json"), summary)
+    if bar:
+        bar.update(1)
+        bar.close()
+    print(md)
+    print("\nmethod | payload | Σ error (1e-2 rad) [95% CI] | improvement | EE improvement | to 2x (traj)")
+    for m, e in summary_methods.items():
+        for p in PAYLOADS:
+            x = e[f"payload_{p:g}"]
+            ci = x["sum_error_1e-2rad"]["ci95"]
+            print(f"{e['label']} | {p:g} kg | {x['sum_error_1e-2rad']['mean']:.2f}"
+                  f"{'' if ci is None else f' ± {ci:.2f}'} | {x['improvement_x']:.2f}x | {x['ee_improvement_x']:.2f}x | "
+                  f"{e['trajectories_to_2x']}")
+    print(f"wrote {out}/summary.json, tables.md, fig3_tracking.png, fig4_learning_curves.png "
+          f"({time.perf_counter() - _T0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
