@@ -86,8 +86,13 @@ def eval_worker(spec: dict) -> dict:
     from srcp_jax.training import online
 
     test = trj.standard_set("test", cache_dir=spec["cache_dir"])  # the 100-trajectory test set; first n used
-    robot = RealRobot(hidden_seed=spec["hidden_seed"], payload_kg=spec["payload"],
-                      controller=ctl.ControllerConfig(kind=spec.get("controller", "id")))
+    if spec.get("learned_model"):  # the learned coarse simulator as the robot (ablations in simulation)
+        from srcp_jax import coarse_sim as cs
+
+        robot = online.LearnedRobot(cs.load(spec["learned_model"]))
+    else:
+        robot = RealRobot(hidden_seed=spec["hidden_seed"], payload_kg=spec["payload"],
+                          controller=ctl.ControllerConfig(kind=spec.get("controller", "id")))
     ee = ev.EEKinematics()
     step_fn = None
     if spec.get("policy"):
