@@ -533,6 +533,28 @@ class OnlineTrainer:
             out[k] = float(np.mean([x[k] for x in sm]))
         return out
 
+    def warmup(self) -> float:
+        """Compile the policy steps (every padding bucket of the trajectory sets) and the SAC update
+        before the robot moves, so the real-time loop never waits for a compile. Returns seconds."""
+        t0 = time.perf_counter()
+        st = self.state
+        lengths = np.concatenate([np.asarray(self.train_set.lengths), np.asarray(self.eval_set.lengths)])
+        buckets = sorted({int(-(-int(L) // policy_lib.PAD_BUCKET)) for L in lengths})
+        p_o = np.concatenate([bf.NEUTRAL_Q, np.zeros(7)]).astype(np.float32)
+        hist = mdp.history_init(jnp.asarray(p_o))
+        for b in buckets:
+            L = b * policy_lib.PAD_BUCKET
+            ref = policy_lib.padded_reference(np.tile(bf.NEUTRAL_Q, (L, 1)), np.zeros((L, 7)))
+            carry = mdp.carry_init(st.mdp_cfg, ref[0][0], ref[1][0])
+            for fn in (self._train_step, self._eval_step):
+                jax.block_until_ready(fn(st.acting_params, hist, carry, jnp.zeros(14, jnp.float32), p_o, np.bool_(True),
+                                         *ref, np.int32(0), jax.random.PRNGKey(0)))
+        B = st.sac_cfg.batch_size
+        batch = Transition(obs=jnp.zeros((B, 112)), action_u=jnp.full((B, 14), 0.5), reward=jnp.zeros(B),
+                           next_obs=jnp.zeros((B, 112)), terminal=jnp.zeros(B), truncated=jnp.zeros(B))
+        jax.block_until_ready(sac.update(st.agent, batch)[0].step)  # result discarded
+        return time.perf_counter() - t0
+
     # -- main loop -----------------------------------------------------------------------------------
     def train(self, progress_fn: Optional[Callable[[str, int, dict], None]] = None,
               time_limit_s: Optional[float] = None, stop_after_episodes: Optional[int] = None) -> OnlineState:
@@ -542,6 +564,8 @@ class OnlineTrainer:
         ocfg = st.ocfg
         if st.episode == 0 and ocfg.eval_every and progress_fn is not None:
             progress_fn("eval", 0, self.evaluate())
+        if ocfg.timing == "realtime":
+            self.warmup()
         learner = _Learner(self) if ocfg.timing == "realtime" else None
         try:
             ran = 0

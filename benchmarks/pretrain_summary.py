@@ -1,0 +1,76 @@
+"""benchmarks/results/pretrain.json from a GPU pretraining run (experiments/gpu_pretrain.sh output)
+and, optionally, the zero-shot real-robot evaluation of its checkpoint (experiments/evaluate.py
+--policy ... JSON).
+
+    python benchmarks/pretrain_summary.py --run runs/gpu_pretrain_2/pretrain \\
+        --zero-shot results/pretrain_zero_shot/policy_eval.json --out benchmarks/results/pretrain.json
+
+Rows (one per run): device, seeds, num_envs, wallclock_s (including compile, to the first
+evaluation where the mean over seeds reached 2x and 3x the baseline on the MJX nominal model;
+null if never), compile_s, improvement_x (final, mean over seeds, and per seed), curve (env steps,
+wall s, per-seed improvement), zero_shot_real_improvement_x (test set, payload 0 / 0.9).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from srcp_jax import provenance  # noqa: E402
+
+
+def row_of(run: str, zero_shot: str | None) -> dict:
+    s = json.load(open(os.path.join(run, "summary.json")))
+    evals = [json.loads(line) for line in open(os.path.join(run, "evals.jsonl")) if line.strip()]
+    curve = [{"env_steps": e["env_steps"], "wall_s": e["wall_s"], "improvement_x": e["per_seed"]["eval/improvement_x"],
+              "joint_err_sum_1e2rad": e["per_seed"]["eval/joint_err_sum_1e2rad"]} for e in evals]
+
+    def first(x):
+        for c in curve:
+            if np.mean(c["improvement_x"]) >= x:
+                return c["wall_s"]
+        return None
+
+    cfg = s.get("config", {})
+    pcfg = cfg.get("pretrain", {}) if isinstance(cfg, dict) else {}
+    row = {"device": s["device"], "seeds": len(curve[-1]["improvement_x"]), "num_envs": pcfg.get("num_envs"),
+           "wallclock_s": {"to_2x": first(2.0), "to_3x": first(3.0), "total": s["wallclock_s"]},
+           "compile_s": s["compile_s"], "improvement_x": float(np.mean(curve[-1]["improvement_x"])),
+           "improvement_x_per_seed": curve[-1]["improvement_x"], "env_steps_per_seed": s["env_steps_per_seed"],
+           "randomize": (cfg.get("env", {}) or {}).get("randomize") if isinstance(cfg, dict) else None,
+           "git_commit_of_run": s.get("git_commit"), "curve": curve, "source": run}
+    if zero_shot:
+        z = json.load(open(zero_shot))
+        by = {}
+        for e in z["entries"]:
+            by.setdefault(e["payload_kg"], {})[e["controller"]] = e
+        row["zero_shot_real_improvement_x"] = {
+            f"payload_{p:g}": d["id"]["sum_error_1e-2rad"] / d["id+SRCP"]["sum_error_1e-2rad"]
+            for p, d in by.items() if "id" in d and "id+SRCP" in d}
+        row["zero_shot_source"] = zero_shot
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", action="append", required=True, help="pretraining output dir (summary.json, evals.jsonl)")
+    ap.add_argument("--zero-shot", action="append", default=[], help="evaluate.py --policy JSON, one per --run or none")
+    ap.add_argument("--out", default="benchmarks/results/pretrain.json")
+    a = ap.parse_args(argv)
+    zs = a.zero_shot + [None] * (len(a.run) - len(a.zero_shot))
+    rows = [row_of(r, z) for r, z in zip(a.run, zs)]
+    provenance.write_json(a.out, {"rows": rows, **provenance.provenance(vars(a), {})})
+    print("device | seeds | envs | to 2x s | to 3x s | compile s | final improvement | zero-shot real")
+    for r in rows:
+        print(f"{r['device'][:30]} | {r['seeds']} | {r['num_envs']} | {r['wallclock_s']['to_2x']} | {r['wallclock_s']['to_3x']} | "
+              f"{r['compile_s']:.0f} | {r['improvement_x']:.2f}x | {r.get('zero_shot_real_improvement_x')}")
+
+
+if __name__ == "__main__":
+    main()
