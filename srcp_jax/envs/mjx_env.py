@@ -101,9 +101,14 @@ class MJXEnv:
                  params: model_lib.ArmParams = model_lib.ArmParams(),
                  randomization: RandomizationConfig = RandomizationConfig(),
                  path_tolerance: float = 0.35, limit_margin: float = 0.02,
-                 construction: str = "rotor", ff_batch: Optional[str] = None):
+                 construction: str = "rotor", ff_batch: Optional[str] = None, latency_steps: int = 0):
         if ctl_cfg.kind != "id":
             raise ValueError("the MJX env runs the vendor ID controller (kind='id')")
+        # command latency (inner steps) of the un-randomised env (nominal_phys); e.g. a fitted
+        # simulator's (srcp_jax.physics_fit.mjx_env_kwargs). Randomisation draws its own latency.
+        if not 0 <= int(latency_steps) <= ctl_cfg.substeps:
+            raise ValueError(f"latency_steps must be in [0, {ctl_cfg.substeps}], got {latency_steps}")
+        self.latency_steps = int(latency_steps)
         self.mdp_cfg, self.ctl_cfg, self.params, self.dr = mdp_cfg, ctl_cfg, params, randomization
         if ff_batch is None:
             ff_batch = "map" if jax.default_backend() == "cpu" else "vmap"
@@ -140,7 +145,7 @@ class MJXEnv:
             tendon_damping=jnp.asarray(m.tendon_damping, jnp.float32),
             dof_armature=jnp.asarray(m.dof_armature, jnp.float32), dof_damping=jnp.asarray(m.dof_damping, jnp.float32),
             jnt_stiffness=jnp.asarray(m.jnt_stiffness, jnp.float32), qpos_spring=jnp.asarray(m.qpos_spring, jnp.float32),
-            coulomb=jnp.asarray(self.params.motor_coulomb, jnp.float32), latency=jnp.int32(0),
+            coulomb=jnp.asarray(self.params.motor_coulomb, jnp.float32), latency=jnp.int32(self.latency_steps),
             noise_q=jnp.float32(0.0), noise_qd=jnp.float32(0.0))
 
     def randomize(self, rng: jnp.ndarray) -> PhysParams:
