@@ -57,18 +57,16 @@ def load_set(spec: str, n, cache_dir: str):
 
 
 def load_corrector(path: str, seed_index: int):
-    """A factory of per-episode ReferenceCorrectors from a checkpoint (MDP config checked)."""
-    from srcp_jax import mdp as mdp_lib
+    """A factory of per-episode ReferenceCorrectors (policy mode) from a pretraining or online
+    checkpoint. The corrector runs the MDP config stored WITH the checkpoint (state scaling,
+    a_max, filter), so a policy never runs with another scaling than it learned with."""
     from srcp_jax import policy as policy_lib
-    from srcp_jax.training import checkpoint as ckpt
 
     try:
-        restored = ckpt.restore(path)
-        agent = restored.agent_for_seed(seed_index)
-        ckpt.check_mdp(restored.mdp_cfg, mdp_lib.MDPConfig(), restored.path)
+        agent, mdp_cfg = policy_lib.load_agent_any(path, seed_index)
     except (OSError, ValueError, RuntimeError, IndexError, KeyError) as e:
         raise SystemExit(f"error: cannot load policy checkpoint {path}: {e}") from None
-    return lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, restored.mdp_cfg, deterministic=True)
+    return lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=True)
 
 
 def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "baseline") -> None:
