@@ -10,7 +10,9 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 experiments/pretrain.py --env mjx --seeds ${SEEDS:-3} --steps ${STEPS:-8000000} \
   --time-limit-s ${TL:-520} --checkpoint-dir "$OUT/ckpt" --no-replay-in-checkpoint \
   --out "$OUT/pretrain" --no-tqdm "$@" 2>&1 | grep -v "Failed to import" | tail -60
-# the device tool returns at most a few folder levels: pack the checkpoint and TensorBoard logs
-tar -C "$OUT" -cf "$OUT/ckpt.tar" ckpt && rm -rf "$OUT/ckpt"
+# the device tool returns files of limited size and folder depth: export each seed's agent (~1 MB,
+# no env states / replay) and pack it; the full state (tens of MB) stays behind
+python3 experiments/export_agents.py --checkpoint "$OUT/ckpt" --out "$OUT/agents" 2>&1 | grep -v "Failed to import"
+tar -C "$OUT" -czf "$OUT/agents.tar.gz" agents && rm -rf "$OUT/agents" "$OUT/ckpt"
 [ -d "$OUT/pretrain/tb" ] && tar -C "$OUT/pretrain" -cf "$OUT/pretrain/tb.tar" tb && rm -rf "$OUT/pretrain/tb"
 ls -la "$OUT" "$OUT/pretrain"

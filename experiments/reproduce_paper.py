@@ -45,11 +45,11 @@ from srcp_jax import provenance  # noqa: E402
 
 PRESETS = {
     # quick: the whole pipeline on a 2-core CPU in about 15 minutes (1 seed, fewer trajectories)
-    "quick": dict(seeds=1, episodes=120, methods="random,informed", test_n=30, record_n=60, fit_epochs=600,
-                  ii_episodes=150, eval_every=40, eval_trajectories=5, jobs=2),
+    "quick": dict(seeds=1, episodes=400, methods="random,informed", test_n=30, record_n=60, fit_epochs=600,
+                  ii_episodes=150, eval_every=100, eval_trajectories=5, jobs=2, extra_hidden_seed=1),
     # full: the paper's protocol (3 seeds, 1000 real trajectories, 100 test trajectories)
     "full": dict(seeds=3, episodes=1000, methods="random,informed,mjx", test_n=100, record_n=200,
-                 fit_epochs=3000, ii_episodes=500, eval_every=50, eval_trajectories=10, jobs=9),
+                 fit_epochs=3000, ii_episodes=500, eval_every=50, eval_trajectories=10, jobs=9, extra_hidden_seed=1),
 }
 PAYLOADS = (0.0, 0.9)
 LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+MJX-pretrained"}
@@ -297,7 +297,7 @@ def build_parser():
     ap.add_argument("--jobs", type=int, default=None, help="parallel processes")
     ap.add_argument("--hidden-seed", type=int, default=0)
     ap.add_argument("--extra-hidden-seed", type=int, default=None,
-                    help="also evaluate the final policies on this other hidden seed (generalisation)")
+                    help="also evaluate the final policies on this other hidden seed (generalisation; default 1, -1: off)")
     ap.add_argument("--coarse-sim", default=None, help="reuse a fitted coarse simulator (skip recording + fit)")
     ap.add_argument("--informed-checkpoint", default=None, help="reuse an informed-init checkpoint")
     ap.add_argument("--mjx-checkpoint", default=None, help="MJX-pretrained checkpoint (method 'mjx')")
@@ -411,7 +411,8 @@ def main(argv=None):
 
     # ---- 3. evaluation on the unseen test set ---------------------------------------------------
     specs = []
-    hidden_seeds = [args.hidden_seed] + ([args.extra_hidden_seed] if args.extra_hidden_seed is not None else [])
+    extra = cfg.get("extra_hidden_seed")
+    hidden_seeds = [args.hidden_seed] + ([extra] if extra is not None and extra >= 0 and extra != args.hidden_seed else [])
     for hs in hidden_seeds:
         for p in PAYLOADS:
             base = {"n": cfg["test_n"], "cache_dir": args.cache_dir, "hidden_seed": hs, "payload": p}
