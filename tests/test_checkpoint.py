@@ -302,3 +302,26 @@ def test_zero_size_leaves_round_trip(tmp_path):
     ck._orbax_save(tmp_path / "x", ck._to_numpy(tree))
     back = ck._fill(jax.eval_shape(lambda: tree), ck._orbax_restore(tmp_path / "x"), tmp_path / "x", "tree")
     assert back["empty"].shape == (0, 4) and leaves_equal(back, tree)
+
+
+def test_export_agents_to_small_online_checkpoints(saved, trained, tmp_path):
+    """experiments/export_agents.py: each seed's agent as an online-format checkpoint that the
+    driver policy and the online loop load; its actor equals the pretrained seed's."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
+    import export_agents
+
+    from srcp_jax import policy
+    from srcp_jax.training import online
+
+    d, _ = saved
+    export_agents.main(["--checkpoint", str(d), "--out", str(tmp_path / "agents")])
+    for i in range(2):
+        st = online.load_checkpoint(tmp_path / "agents" / f"seed{i}")
+        assert leaves_equal(st.agent.actor_params, select_seed(trained.agent, i).actor_params)
+        assert leaves_equal(st.agent.critic_params, select_seed(trained.agent, i).critic_params)
+        size = sum(f.stat().st_size for f in (tmp_path / "agents" / f"seed{i}").rglob("*") if f.is_file())
+        assert size < 3_000_000  # small enough for a size-limited channel
+    corr = policy.ReferenceCorrector.load(tmp_path / "agents" / "seed1" / "ckpt")
+    assert corr.mdp_cfg == st.mdp_cfg
