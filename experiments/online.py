@@ -180,8 +180,11 @@ def build_parser():
     ap.add_argument("--keep-lr-phase", action="store_true", help="continue the pretrained LR phase / update counter")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--robot", choices=("real", "learned"), default="real")
+    ap.add_argument("--robot", choices=("real", "learned", "physics"), default="real",
+                    help="real: the CPU real robot; learned: the neural coarse simulator; physics: the "
+                         "physics-fitted coarse simulator (both as pretraining robots)")
     ap.add_argument("--learned-model", default=None, help="--robot learned: coarse-simulator directory")
+    ap.add_argument("--physics-fit", default=None, help="--robot physics: experiments/fit_physics.py output")
     ap.add_argument("--hidden-seed", type=int, default=0)
     ap.add_argument("--payload", type=float, default=0.0)
     ap.add_argument("--faults", action="append", default=[], metavar="KEY=VALUE")
@@ -216,6 +219,8 @@ def main(argv=None):
         ap.error("--init checkpoint needs --init-checkpoint PATH")
     if args.robot == "learned" and not args.learned_model:
         ap.error("--robot learned needs --learned-model PATH")
+    if args.robot == "physics" and not args.physics_fit:
+        ap.error("--robot physics needs --physics-fit PATH")
     if args.train_trajectories <= 0:
         ap.error("--train-trajectories must be positive")
     try:
@@ -248,6 +253,15 @@ def main(argv=None):
                           noise=not args.no_robot_noise)
         robot_info = {"kind": "real", "hidden_seed": args.hidden_seed, "payload_kg": args.payload,
                       "faults": dataclasses.asdict(faults)}
+    elif args.robot == "physics":
+        from srcp_jax import physics_fit as pf
+
+        try:
+            fit = pf.load_fit(args.physics_fit)
+        except (OSError, ValueError, KeyError) as e:
+            ap.error(f"--physics-fit {args.physics_fit}: {e}")
+        robot = online.SafeSimRobot(pf.PhysicsSim(fit.arm_params, fit.latency_steps))
+        robot_info = {"kind": "physics", "fit": args.physics_fit, "latency_steps": int(fit.latency_steps)}
     else:
         from srcp_jax import coarse_sim as cs
 

@@ -195,3 +195,25 @@ def test_sigkill_resume_cli(tmp_path):
     for x, y in zip(jax.tree.leaves(a.agent), jax.tree.leaves(b.agent)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert sorted(os.listdir(run / "episodes")) == [f"ep_{i:06d}.npz" for i in range(4)]
+
+
+def test_safe_sim_robot_applies_the_safety_layer():
+    from srcp_jax import baxter_facts as bf
+    from srcp_jax.real_robot import Reading
+
+    class Lagging:  # a simulator whose arm never moves
+        def reset(self, q0):
+            self.q = np.asarray(q0, float)
+            return Reading(self.q.copy(), np.zeros(7))
+
+        def step(self, q_f, qd_f):
+            return Reading(self.q.copy(), np.zeros(7))
+
+    r = online.SafeSimRobot(Lagging())
+    q0 = bf.NEUTRAL_Q.copy()
+    r.reset(q0)
+    assert not r.step(q0 + 0.3, np.zeros(7)).aborted  # 0.30 rad < 0.35 rad tolerance
+    rd = r.step(q0 + 0.4, np.zeros(7))
+    assert rd.aborted and "path tolerance" in rd.abort_reason
+    with pytest.raises(RuntimeError):
+        r.step(q0, np.zeros(7))
