@@ -159,6 +159,7 @@ def main(argv=None):
              "sum_error_1e-2rad": col["sum_error_across_seeds"], "ee_error_cm": col["ee_error_across_seeds"],
              "improvement_x": base_sum / col["sum_error_1e-2rad"],
              "trajectories_to_2x": to2, "jerk": col["smoothness"].get("jerk_rms"),
+             "vel_error_sum": float(np.mean([np.sum(x["per_joint_vel_error"]) for x in per])),
              "fraction_at_bound": col["smoothness"].get("fraction_at_bound"), "aborts": col["aborts_per_100"],
              "wallclock_s": [r["wallclock_s"] for r in runs]}
         if base_real is not None:
@@ -173,13 +174,15 @@ def main(argv=None):
         rows.append(f"| {v} | {e['sum_error_1e-2rad']['mean']:.2f}{'' if ci is None else f' ± {ci:.2f}'} | "
                     f"{e['improvement_x']:.2f}x | {e['ee_error_cm']['mean']:.2f} | "
                     f"{(np.mean(reached) if reached else float('nan')):.0f} ({len(reached)}/{len(to2)}) | "
-                    f"{e['jerk']:.1f} | {e['fraction_at_bound']:.3f} | {e['aborts']:.1f} | "
+                    f"{e['vel_error_sum']:.2f} | {e['jerk']:.1f} | {e['fraction_at_bound']:.3f} | {e['aborts']:.1f} | "
                     + (f"{e['real_robot_zero_shot']['improvement_x']:.2f}x |" if "real_robot_zero_shot" in e else "- |"))
     head = (f"Training robot: {args.robot}{' (' + args.learned_model + ')' if learned else ''}; {args.seeds} seeds x "
-            f"{args.episodes} trajectories from random init; baseline Σ {base_sum:.2f} (training robot, {args.test_n} "
+            f"{args.episodes} trajectories from random init; baseline Σ {base_sum:.2f}, Σ vel. error "
+            f"{float(np.sum(base['per_joint_vel_error'])):.2f} rad/s (training robot, {args.test_n} "
             f"test trajectories){'' if base_real is None else f'; real robot baseline Σ {base_real:.2f} ({args.real_test_n} test trajectories)'}\n\n"
             "| variant | Σ error, 1e-2 rad (95% CI) | improvement | EE, cm | trajectories to 2x (runs reaching) | "
-            "jerk RMS, rad/s³ | at bound | aborts/100 | real robot zero-shot |\n|---|---|---|---|---|---|---|---|---|")
+            "Σ vel. error, rad/s | jerk RMS, rad/s³ | at bound | aborts/100 | real robot zero-shot |\n"
+            "|---|---|---|---|---|---|---|---|---|---|")
     md = head + "\n" + "\n".join(rows)
     open(os.path.join(out, "table.md"), "w").write(md + "\n")
     try:
