@@ -99,7 +99,7 @@ def main(argv=None):
 
     trj.standard_set("test", cache_dir=args.cache_dir)
     base_spec = {"n": 20, "cache_dir": args.cache_dir, "hidden_seed": 0, "payload": 0.0, "controller": "id",
-                 "learned_model": learned}
+                 "learned_model": learned, "plot_index": -1}  # no Fig. 3 logs in the ablation JSON
     base = rp.eval_worker(dict(base_spec, n=args.test_n))
     base_sum = base["sum_error_1e-2rad"]
 
