@@ -138,9 +138,10 @@ def main(argv=None):
     if args.real_test_n > 0 and learned:
         specs.append(dict(base_spec, n=args.real_test_n, learned_model=None, name="baseline_real"))
 
-    def fresh(sp):
+    def fresh(sp):  # same spec (the Fig. 3 log switch aside) -> reuse the stored evaluation
         p = os.path.join(out, "eval", sp["name"] + ".json")
-        return os.path.exists(p) and json.load(open(p)).get("spec") == sp
+        strip = lambda d: {k: v for k, v in d.items() if k != "plot_index"}  # noqa: E731
+        return os.path.exists(p) and strip(json.load(open(p)).get("spec", {})) == strip(sp)
 
     todo = [sp for sp in specs if not fresh(sp)]
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
@@ -201,10 +202,12 @@ def main(argv=None):
         ax[0].set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
         ax[0].set_ylabel("Σ joint error, 1e-2 rad (test, mode)")
         ax[0].legend(fontsize=7)
-        for v in names:
+        colors = plt.cm.tab20(np.linspace(0, 1, max(len(names), 2)))
+        for k, v in enumerate(names):
             c = rp._curves([os.path.join(work, f"{v}_s{s}") for s in range(args.seeds)], "sum_error_1e-2rad")
             if c is not None:
-                ax[1].plot(c[0], c[1], label=v, lw=1)
+                ax[1].plot(c[0], c[1], label=v, lw=1.6 if v == "default" else 1, color="k" if v == "default" else colors[k],
+                           ls="-" if k % 2 == 0 else "--")
         ax[1].axhline(base_sum, color="k", ls="--")
         ax[1].set_xlabel("training trajectories")
         ax[1].set_ylabel("Σ joint error (sampled, moving mean 10)")
