@@ -24,25 +24,9 @@ from srcp_jax import provenance  # noqa: E402
 from srcp_jax import real_robot as rr  # noqa: E402
 from srcp_jax import trajectories as tr  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cli_types import non_negative_float, positive_int  # noqa: E402
 
-def non_negative_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not np.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"payload must be a finite non-negative mass in kg, got {s}")
-    return v
-
-
-def positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
-    return v
 
 
 def load_set(spec: str, n, cache_dir: str):

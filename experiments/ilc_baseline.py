@@ -34,6 +34,9 @@ from srcp_jax import provenance  # noqa: E402
 from srcp_jax import real_robot as rr  # noqa: E402
 from srcp_jax import trajectories as tr  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cli_types import gain_float, non_negative_float, non_negative_int, positive_float, positive_int  # noqa: E402
+
 # The sweep grid (scalar gains, the same on every joint).
 SWEEP_GRID = {
     "lead": [0, 1, 2],
@@ -43,62 +46,12 @@ SWEEP_GRID = {
 }
 
 
-def non_negative_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not np.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"payload must be a finite non-negative mass in kg, got {s}")
-    return v
-
-
-def positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not np.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite positive number, got {s}")
-    return v
-
-
-def gain_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not np.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"gain must be finite and non-negative, got {s}")
-    return v
-
-
 def cutoff(s: str):
     if s.lower() == "none":
         return None
     v = positive_float(s)
     if v >= 10.0:
         raise argparse.ArgumentTypeError(f"cut-off must be below the 10 Hz Nyquist frequency (or 'none'), got {s}")
-    return v
-
-
-def positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
-    return v
-
-
-def non_negative_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be non-negative, got {v}")
     return v
 
 

@@ -172,8 +172,8 @@ def test_cli_rejects_bad_values(capsys):
     spec = importlib.util.spec_from_file_location("ilc_cli", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    for argv, msg in [(["--trajectories", "train"], "invalid choice"), (["--n", "0"], "must be positive"),
-                      (["--payload", "-1"], "non-negative"), (["--iterations", "x"], "not an integer"),
+    for argv, msg in [(["--trajectories", "train"], "invalid choice"), (["--n", "0"], "count must be finite and > 0"),
+                      (["--payload", "-1"], "payload (kg) must be finite and >= 0"), (["--iterations", "x"], "not an integer"),
                       (["--cutoff", "11"], "Nyquist"), (["--gain-q", "nan"], "gain")]:
         with pytest.raises(SystemExit) as e:
             mod.main(argv)
