@@ -6,6 +6,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from srcp_jax import mdp
+
 
 def step_autoreset(env, state, u):
     """env.step, then env.reset (fresh trajectory) where the episode ended. Returns
@@ -32,3 +34,28 @@ def device_bank(bank_q, bank_qd, bank_len):
     if bank_len.shape != (bank_q.shape[0],) or bank_len.min() < 3 or bank_len.max() > bank_q.shape[1]:
         raise ValueError("bank_len must be (N,) with 3 <= length <= T_max")
     return jnp.asarray(bank_q), jnp.asarray(np.asarray(bank_qd, np.float32)), jnp.asarray(bank_len)
+
+
+def bank_window(env, traj, t):
+    """p_r(t), p_r(t+1), p_r(t+2) of bank trajectory `traj` (mdp.reference_window)."""
+    return mdp.reference_window(env.bank_q[traj], env.bank_qd[traj], env.bank_len[traj], t)
+
+
+def encoder_noise(rng, q, qd, sigma_q, sigma_qd):
+    """Gaussian encoder noise on a reading (returned unchanged when both sigmas are python 0.0)."""
+    if isinstance(sigma_q, float) and isinstance(sigma_qd, float) and sigma_q == 0.0 and sigma_qd == 0.0:
+        return q, qd
+    k1, k2 = jax.random.split(rng)
+    return q + sigma_q * jax.random.normal(k1, (7,)), qd + sigma_qd * jax.random.normal(k2, (7,))
+
+
+def episode_start(cfg: mdp.MDPConfig, q_obs, qd_obs, p_r0, p_r1, p_r2):
+    """The MDP side of every reset: (history from the first reading, control carry at p_r(0),
+    state s(0), all-zero step metrics)."""
+    hist = mdp.history_init(jnp.concatenate([q_obs, qd_obs]))
+    carry = mdp.carry_init(cfg, p_r0[:7], p_r0[7:])
+    obs = mdp.make_obs(cfg, hist, p_r0, p_r1, p_r2)
+    z7 = jnp.zeros(7, jnp.float32)
+    metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
+               "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+    return hist, carry, obs, metrics

@@ -26,7 +26,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srcp_jax import baxter_facts as bf
 from srcp_jax import coarse_sim as cs
 from srcp_jax import mdp
 from srcp_jax.envs import common as _common
@@ -79,14 +78,10 @@ class LearnedEnv:
 
     # ------------------------------------------------------------------ helpers
     def _ref(self, traj, t):
-        return mdp.reference_window(self.bank_q[traj], self.bank_qd[traj], self.bank_len[traj], t)
+        return _common.bank_window(self, traj, t)
 
     def _encoders(self, rng, q, qd):
-        if self.obs_noise_q == 0.0 and self.obs_noise_qd == 0.0:
-            return q, qd
-        k1, k2 = jax.random.split(rng)
-        return (q + self.obs_noise_q * jax.random.normal(k1, (7,)),
-                qd + self.obs_noise_qd * jax.random.normal(k2, (7,)))
+        return _common.encoder_noise(rng, q, qd, self.obs_noise_q, self.obs_noise_qd)
 
     # ------------------------------------------------------------------ API
     def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> LearnedEnvState:
@@ -99,13 +94,7 @@ class LearnedEnv:
         p = jax.lax.fori_loop(0, self.settle_steps, lambda _, p: self.model.predict(p, hold), hold)
         p = jnp.where(jnp.all(jnp.isfinite(p)), p, hold)
         q, qd = p[:7], p[7:]
-        qo, qdo = self._encoders(k_obs, q, qd)
-        hist = mdp.history_init(jnp.concatenate([qo, qdo]))
-        carry = mdp.carry_init(self.mdp_cfg, p_r0[:7], p_r0[7:])
-        obs = mdp.make_obs(self.mdp_cfg, hist, p_r0, p_r1, p_r2)
-        z7 = jnp.zeros(7, jnp.float32)
-        metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
-                   "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+        hist, carry, obs, metrics = _common.episode_start(self.mdp_cfg, *self._encoders(k_obs, q, qd), p_r0, p_r1, p_r2)
         return LearnedEnvState(q=q, qd=qd, carry=carry, hist=hist, traj=traj, t=jnp.int32(0), obs=obs,
                                reward=jnp.float32(0.0), terminal=jnp.bool_(False), truncated=jnp.bool_(False),
                                metrics=metrics, rng=rng)

@@ -183,12 +183,10 @@ class MJXEnv:
         return d.qpos[self.link_qpos], d.qvel[self.link_dof]
 
     def _encoders(self, rng, phys, q, qd):
-        k1, k2 = jax.random.split(rng)
-        return (q + phys.noise_q * jax.random.normal(k1, (7,)), qd + phys.noise_qd * jax.random.normal(k2, (7,)))
+        return _common.encoder_noise(rng, q, qd, phys.noise_q, phys.noise_qd)
 
     def _ref(self, traj, t):
-        L = self.bank_len[traj]
-        return mdp.reference_window(self.bank_q[traj], self.bank_qd[traj], L, t)
+        return _common.bank_window(self, traj, t)
 
     def _equilibrium(self, m: mjx.Model, q0: jnp.ndarray) -> mjx.Data:
         d = mjx.make_data(m)
@@ -247,13 +245,7 @@ class MJXEnv:
         q0 = p_r0[:7]
         d = self._equilibrium(m, q0)
         q, qd = self._encoders(k_obs, phys, *self._read(d))
-        p_o = jnp.concatenate([q, qd])
-        hist = mdp.history_init(p_o)
-        carry = mdp.carry_init(self.mdp_cfg, p_r0[:7], p_r0[7:])
-        obs = mdp.make_obs(self.mdp_cfg, hist, p_r0, p_r1, p_r2)
-        z7 = jnp.zeros(7)
-        metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
-                   "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+        hist, carry, obs, metrics = _common.episode_start(self.mdp_cfg, q, qd, p_r0, p_r1, p_r2)
         return EnvState(data=d, phys=phys, seg=(q0, p_r0[7:], q0, p_r0[7:]), carry=carry, hist=hist, traj=traj,
                         t=jnp.int32(0), obs=obs, reward=jnp.float32(0.0), terminal=jnp.bool_(False),
                         truncated=jnp.bool_(False), metrics=metrics, rng=rng)

@@ -111,15 +111,11 @@ class ToyEnv:
 
     # ------------------------------------------------------------------ helpers
     def _ref(self, traj, t):
-        return mdp.reference_window(self.bank_q[traj], self.bank_qd[traj], self.bank_len[traj], t)
+        return _common.bank_window(self, traj, t)
 
     def _encoders(self, rng, q, qd):
         d = self.dynamics
-        if d.encoder_noise_q == 0.0 and d.encoder_noise_qd == 0.0:
-            return q, qd
-        k1, k2 = jax.random.split(rng)
-        return (q + d.encoder_noise_q * jax.random.normal(k1, (7,)),
-                qd + d.encoder_noise_qd * jax.random.normal(k2, (7,)))
+        return _common.encoder_noise(rng, q, qd, float(d.encoder_noise_q), float(d.encoder_noise_qd))
 
     # ------------------------------------------------------------------ API
     def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> ToyEnvState:
@@ -133,13 +129,7 @@ class ToyEnv:
         p_r0, p_r1, p_r2 = self._ref(traj, 0)
         q = p_r0[:7] + offset / self._k
         qd = jnp.zeros(7, jnp.float32)
-        qo, qdo = self._encoders(k_obs, q, qd)
-        hist = mdp.history_init(jnp.concatenate([qo, qdo]))
-        carry = mdp.carry_init(self.mdp_cfg, p_r0[:7], p_r0[7:])
-        obs = mdp.make_obs(self.mdp_cfg, hist, p_r0, p_r1, p_r2)
-        z7 = jnp.zeros(7, jnp.float32)
-        metrics = {"e_q": jnp.float32(0.0), "e_v": jnp.float32(0.0), "abs_err_q": z7, "abs_err_v": z7,
-                   "abort_reason": jnp.int32(0), "clipped": jnp.float32(0.0)}
+        hist, carry, obs, metrics = _common.episode_start(self.mdp_cfg, *self._encoders(k_obs, q, qd), p_r0, p_r1, p_r2)
         return ToyEnvState(q=q, qd=qd, offset=offset, carry=carry, hist=hist, traj=traj, t=jnp.int32(0), obs=obs,
                            reward=jnp.float32(0.0), terminal=jnp.bool_(False), truncated=jnp.bool_(False),
                            metrics=metrics, rng=rng)
