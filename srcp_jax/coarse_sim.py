@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 from srcp_jax import dynamics_data as dd
+from srcp_jax.configs import check_fields
 
 IN_SIZE, OUT_SIZE = 28, 14
 FORMAT_VERSION = "srcp_jax.coarse_sim/1"
@@ -84,10 +85,7 @@ class CoarseSimConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CoarseSimConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"CoarseSimConfig.from_dict: unknown keys {unknown}")
+        check_fields(cls, d)
         return cls(**dict(d))
 
 

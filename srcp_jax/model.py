@@ -35,6 +35,7 @@ import mujoco
 import numpy as np
 
 from srcp_jax import baxter_facts as bf
+from srcp_jax.configs import check_fields
 
 _T7 = tuple[float, float, float, float, float, float, float]
 
@@ -114,10 +115,7 @@ class ArmParams:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ArmParams":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown ArmParams fields: {sorted(unknown)}")
+        check_fields(cls, d)
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
     def config_hash(self) -> str:

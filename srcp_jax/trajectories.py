@@ -80,6 +80,7 @@ import numpy as np
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import kinematics as kin
+from srcp_jax.configs import check_fields
 
 FORMAT_VERSION = "srcp_jax.trajectories/1"  # layout of the saved file
 GENERATOR_VERSION = "srcp-traj-1"  # bump when the sampling/IK/time parametrisation changes
@@ -210,10 +211,7 @@ class TrajectoryConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrajectoryConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown TrajectoryConfig fields: {sorted(unknown)}")
+        check_fields(cls, d)
         kw = dict(d)
         if "joint_speed_fraction" in kw:
             kw["joint_speed_fraction"] = tuple(tuple(p) for p in kw["joint_speed_fraction"])

@@ -54,6 +54,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from srcp_jax.configs import check_fields
 from srcp_jax.agents import distributions
 from srcp_jax.agents.networks import Actor, TwinCritic, init_actor, init_critic
 from srcp_jax.agents.replay import ReplayBuffer, Transition, replay_sample
@@ -126,10 +127,7 @@ class SACConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SACConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown SACConfig fields: {sorted(unknown)}")
+        check_fields(cls, d)
         return cls(**d)
 
 

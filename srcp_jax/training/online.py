@@ -63,6 +63,7 @@ from srcp_jax import baxter_facts as bf
 from srcp_jax import evaluation
 from srcp_jax import mdp
 from srcp_jax import policy as policy_lib
+from srcp_jax.configs import check_fields
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import HostReplay, Transition
 from srcp_jax.training import checkpoint as ckpt_lib
@@ -120,10 +121,7 @@ class OnlineConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "OnlineConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown OnlineConfig fields: {unknown}")
+        check_fields(cls, d)
         return cls(**dict(d))
 
 

@@ -49,6 +49,7 @@ import numpy as np
 from flax import struct
 
 from srcp_jax import baxter_facts as bf
+from srcp_jax.configs import check_fields
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import ReplayBuffer, Transition, example_transition, replay_init, replay_insert
 
@@ -157,10 +158,7 @@ class PretrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "PretrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown PretrainConfig fields: {unknown}")
+        check_fields(cls, d)
         return cls(**dict(d))
 
 
