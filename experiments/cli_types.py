@@ -1,8 +1,12 @@
-"""argparse value types shared by the experiment scripts: each names what is wrong."""
+"""argparse value types and `--override key=value` parsing shared by the experiment scripts;
+each error names what is wrong."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import types
+import typing
 
 import numpy as np
 
@@ -32,3 +36,47 @@ positive_float = bounded(float, strict=True, what="value")
 gain_float = bounded(float, what="gain")
 positive_int = bounded(int, low=0, strict=True, what="count")
 non_negative_int = bounded(int, what="count")
+
+
+def field_types(cls) -> dict[str, typing.Any]:
+    """Field name -> resolved type hint of a config dataclass (what `parse_field_value` parses)."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def parse_field_value(raw: str, tp, key: str):
+    """An `--override key=value` string as a value of type hint `tp`: bool, int, float, str,
+    Optional[...] ('none'), tuples (comma-separated). ValueError naming the key otherwise."""
+    s = raw.strip()
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, getattr(types, "UnionType", None)):
+        if s.lower() == "none" and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return parse_field_value(s, inner[0], key)
+    if tp is bool:
+        if s.lower() in ("true", "1", "yes"):
+            return True
+        if s.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError(f"--override {key}={raw}: expected true/false")
+    if tp is int:
+        try:
+            f = float(s)
+        except ValueError:
+            raise ValueError(f"--override {key}={raw}: expected an integer") from None
+        if not f.is_integer():
+            raise ValueError(f"--override {key}={raw}: expected an integer")
+        return int(f)
+    if tp is float:
+        try:
+            return float(s)
+        except ValueError:
+            raise ValueError(f"--override {key}={raw}: expected a number") from None
+    if tp is str:
+        return s
+    if origin is tuple:
+        elem = args[0] if args else float
+        return tuple(parse_field_value(x, elem, key) for x in s.split(",") if x.strip())
+    raise ValueError(f"--override {key}: unsupported field type {tp}")

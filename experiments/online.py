@@ -49,35 +49,15 @@ from srcp_jax.agents import sac  # noqa: E402
 from srcp_jax.real_robot import Faults, RealRobot  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cli_types import field_types, parse_field_value  # noqa: E402
+
 BASELINE_JSON = "results/baseline_error_stats.json"
 
 
-def _parse_value(v: str, current):
-    s = v.strip()
-    if isinstance(current, bool):
-        if s.lower() in ("true", "1", "yes"):
-            return True
-        if s.lower() in ("false", "0", "no"):
-            return False
-        raise ValueError(f"expected true/false, got {v!r}")
-    if isinstance(current, int) and not isinstance(current, bool):
-        return int(s)
-    if isinstance(current, float):
-        return float(s)
-    if isinstance(current, tuple):
-        return tuple(type(current[0])(x) if current else float(x) for x in s.split(","))
-    if current is None:
-        if s.lower() == "none":
-            return None
-        try:
-            return int(s)
-        except ValueError:
-            return float(s)
-    return s
-
-
 def apply_overrides(pairs, cfgs: dict):
-    """cfgs: prefix -> dataclass instance; returns the updated dict. Raises ValueError naming the key."""
+    """cfgs: prefix -> dataclass instance; returns the updated dict. Raises ValueError naming the key.
+    A key without prefix goes to the first config that has the field."""
     out = dict(cfgs)
     for item in pairs:
         if "=" not in item:
@@ -88,8 +68,9 @@ def apply_overrides(pairs, cfgs: dict):
         if not targets or targets[0] not in out or not any(f.name == name for f in dataclasses.fields(out[targets[0]])):
             raise ValueError(f"--override: unknown field {key!r} (configs: {', '.join(out)})")
         p = targets[0]
+        v = parse_field_value(value, field_types(type(out[p]))[name], key)
         try:
-            out[p] = dataclasses.replace(out[p], **{name: _parse_value(value, getattr(out[p], name))})
+            out[p] = dataclasses.replace(out[p], **{name: v})
         except (TypeError, ValueError) as e:
             raise ValueError(f"--override {key}={value}: {e}") from None
     return out

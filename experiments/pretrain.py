@@ -40,7 +40,6 @@ import dataclasses  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
-import typing  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -52,6 +51,9 @@ from srcp_jax.agents import SACConfig  # noqa: E402
 from srcp_jax.training import checkpoint as ckpt  # noqa: E402
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, train  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cli_types import field_types, parse_field_value  # noqa: E402
+
 _SHARED = ("batch_size", "replay_capacity", "learning_starts", "lr_period_updates")  # PretrainConfig wins
 
 
@@ -60,50 +62,9 @@ _SHARED = ("batch_size", "replay_capacity", "learning_starts", "lr_period_update
 # ------------------------------------------------------------------------------------------------
 
 
-def _field_types(cls) -> dict[str, typing.Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-def _parse_value(raw: str, tp, key: str):
-    s = raw.strip()
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if s.lower() == "none" and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _parse_value(s, inner[0], key)
-    if tp is bool:
-        if s.lower() in ("true", "1", "yes"):
-            return True
-        if s.lower() in ("false", "0", "no"):
-            return False
-        raise ValueError(f"--override {key}={raw}: expected true/false")
-    if tp is int:
-        try:
-            f = float(s)
-        except ValueError:
-            raise ValueError(f"--override {key}={raw}: expected an integer") from None
-        if not f.is_integer():
-            raise ValueError(f"--override {key}={raw}: expected an integer")
-        return int(f)
-    if tp is float:
-        try:
-            return float(s)
-        except ValueError:
-            raise ValueError(f"--override {key}={raw}: expected a number") from None
-    if tp is str:
-        return s
-    if origin is tuple:
-        elem = args[0] if args else float
-        return tuple(_parse_value(x, elem, key) for x in s.split(",") if x.strip())
-    raise ValueError(f"--override {key}: unsupported field type {tp}")
-
-
 def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[str]):
     """Returns (sac_cfg, pcfg, {key: value}) with the overrides applied; ValueError on bad input."""
-    st, pt = _field_types(SACConfig), _field_types(PretrainConfig)
+    st, pt = field_types(SACConfig), field_types(PretrainConfig)
     sac_kw, p_kw, applied = {}, {}, {}
     for item in overrides:
         if "=" not in item:
@@ -123,7 +84,7 @@ def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[st
         if target is None or key not in types:
             known = sorted(set(pt) | set(st))
             raise ValueError(f"--override: unknown key {key!r}; known: {', '.join(known)}")
-        value = _parse_value(raw, types[key], key)
+        value = parse_field_value(raw, types[key], key)
         (p_kw if target == "pretrain" else sac_kw)[key] = value
         applied[f"{target}.{key}"] = value
     try:
