@@ -309,9 +309,11 @@ def _ckpt_dir(run_dir) -> Path:
 
 
 def is_online_checkpoint(path) -> bool:
-    p = Path(path)
-    return (p / "latest").is_file() and (p / (p / "latest").read_text().strip() / "state.json").is_file() and \
-        json.loads((p / (p / "latest").read_text().strip() / "state.json").read_text()).get("format") == ONLINE_FORMAT
+    latest = Path(path) / "latest"
+    if not latest.is_file():
+        return False
+    state = Path(path) / latest.read_text().strip() / "state.json"
+    return state.is_file() and json.loads(state.read_text()).get("format") == ONLINE_FORMAT
 
 
 def save_checkpoint(run_dir, st: OnlineState, keep: int = 2) -> Path:
@@ -364,8 +366,8 @@ def load_checkpoint(path) -> OnlineState:
         raise
     except Exception as e:
         raise ckpt_lib.CheckpointError(f"corrupt online checkpoint {d}: {type(e).__name__}: {e}") from None
-    template = jax.eval_shape(lambda: {"agent": sac.create_agent(jax.random.PRNGKey(0), sac_cfg),
-                                       "acting": sac.create_agent(jax.random.PRNGKey(0), sac_cfg).actor_params})
+    agent_shape = jax.eval_shape(lambda: sac.create_agent(jax.random.PRNGKey(0), sac_cfg))
+    template = {"agent": agent_shape, "acting": agent_shape.actor_params}
     tree = ckpt_lib._fill(template, flat, d, "online agent")
     return OnlineState(agent=tree["agent"], acting_params=tree["acting"], episode=int(state["episode"]),
                        transitions=int(state["transitions"]), updates=int(state["updates"]),
@@ -492,20 +494,24 @@ class OnlineTrainer:
         return np.asarray(ts.q[i, :L]), np.asarray(ts.qd[i, :L])
 
     def _updates(self, agent, n: int, rng: np.random.Generator):
-        """n SAC updates on uniform minibatches of the host replay (chunks of _CHUNK, then singles)."""
+        """n SAC updates on uniform minibatches of the host replay (chunks of _CHUNK, then singles).
+        Metrics (one dict per chunk, its mean, and per single update) are fetched once at the end,
+        so the updates are dispatched without waiting for each other."""
         B = agent.cfg.batch_size
-        out_metrics = []
+        device_metrics = []
         done = 0
         while n - done >= _CHUNK:
             batch = self.replay.sample(rng, B * _CHUNK)
             batches = jax.tree.map(lambda x: jnp.asarray(x.reshape((_CHUNK, B) + x.shape[1:])), batch)
             agent, m = sac.update_many(agent, batches)
-            out_metrics.append(jax.tree.map(lambda x: np.asarray(x).mean(), m))
+            device_metrics.append(m)
             done += _CHUNK
         while done < n:
             agent, m = sac.update(agent, jax.tree.map(jnp.asarray, self.replay.sample(rng, B)))
-            out_metrics.append(jax.tree.map(np.asarray, m))
+            device_metrics.append(m)
             done += 1
+        out_metrics = [jax.tree.map(lambda x: np.asarray(x).mean() if np.ndim(x) else np.asarray(x), m)
+                       for m in jax.device_get(device_metrics)]
         return agent, out_metrics
 
     def evaluate(self) -> dict:
