@@ -350,16 +350,21 @@ def update_many(agent: SACAgent, batches: Transition):
     return jax.lax.scan(update, agent, batches)
 
 
-@functools.partial(jax.jit, static_argnames=("num_updates",))
-def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int):
+@functools.partial(jax.jit, static_argnames=("num_updates", "batch_sharding"))
+def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int, batch_sharding=None):
     """`num_updates` updates, each on a fresh uniform minibatch of `cfg.batch_size` from `buffer`.
 
     Minibatch keys are split from the agent's rng, so a seed still reproduces the run.
+    `batch_sharding` (optional, e.g. `NamedSharding(mesh, P('data'))`): a sharding constraint on
+    the minibatch's leading axis, so that under a sharded `jit` the losses and gradients are
+    computed data-parallel (XLA averages the gradients across devices); None: no constraint.
     """
 
     def body(agent, _):
         rng, k_sample = jax.random.split(agent.rng)
         batch = replay_sample(buffer, k_sample, agent.cfg.batch_size)
+        if batch_sharding is not None:
+            batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, batch_sharding), batch)
         return update(agent.replace(rng=rng), batch)
 
     return jax.lax.scan(body, agent, None, length=num_updates)

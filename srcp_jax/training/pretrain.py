@@ -261,6 +261,7 @@ class Pretrainer:
         self._chunk_jit = jax.jit(self._chunk, donate_argnums=0)
         self._eval_jit = jax.jit(self._evaluate)
         self._baseline_jit = jax.jit(self._baseline)
+        self.batch_sharding = None  # set by the data-parallel trainer (srcp_jax.training.distributed)
         self._compiled: dict = {}
         self._baseline_cache = None
         self.compile_s: dict[str, float] = {}
@@ -290,9 +291,13 @@ class Pretrainer:
         parts = [self._init_jit(jax.random.PRNGKey(s)) for s in seeds]
         agent, env_state, episode, rng = jax.tree.map(lambda *x: jnp.stack(x), *parts)
         n = len(seeds)
-        replay = jax.tree.map(lambda x: jnp.zeros((n,) + x.shape, x.dtype), jax.eval_shape(self._replay_one))
+        replay = self.empty_replay(n)
         return PretrainState(agent=agent, replay=replay, env_state=env_state, episode=episode, rng=rng,
                              seeds=jnp.asarray(seeds, jnp.int32), iteration=jnp.zeros((), jnp.int32))
+
+    def empty_replay(self, num_seeds: int) -> ReplayBuffer:
+        """Zero replay buffers for `num_seeds` seeds (leaves (S, capacity, ...))."""
+        return jax.tree.map(lambda x: jnp.zeros((num_seeds,) + x.shape, x.dtype), jax.eval_shape(self._replay_one))
 
     def state_template(self, num_seeds: int) -> PretrainState:
         """The PretrainState's structure as ShapeDtypeStructs (nothing is computed)."""
@@ -352,7 +357,7 @@ class Pretrainer:
             return agent, zeros, jnp.float32(0.0)
 
         def do(agent):
-            agent, m = sac.update_from_replay(agent, replay, n)
+            agent, m = sac.update_from_replay(agent, replay, n, batch_sharding=self.batch_sharding)
             return agent, {k: jnp.mean(m[k]).astype(jnp.float32) for k in _UPDATE_KEYS}
 
         def skip(agent):
