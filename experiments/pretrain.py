@@ -26,6 +26,16 @@ Outputs in --out: metrics.csv (long format: wall_s, env_steps, seed, key, value)
 (every evaluation, all invocations), tb/seed<k>/ (TensorBoard, if torch.utils.tensorboard or
 tensorboardX imports), summary.json (wallclock incl. compile, compile_s, final eval per seed,
 improvement_x per seed, learning curve, provenance).
+
+Several devices / hosts (srcp_jax/training/distributed.py; data parallel, one agent):
+--devices N: shard the envs and the replay over N local devices (0: all; default 1: the
+single-device path, unchanged). num_envs, batch_size and replay_capacity must be divisible by the
+device count. On a cluster, run the same command in every process with --coordinator HOST:PORT
+--num-processes P --process-id I (jax.distributed.initialize; then --devices 0 means every
+device of every process). Only process 0 writes --out and checkpoints (--checkpoint-dir must be
+on a filesystem every process reads, for --resume).
+
+    python experiments/pretrain.py --env mjx --devices 0 --num-envs 8192 --override batch_size=1024 ...
 """
 
 from __future__ import annotations
@@ -41,6 +51,7 @@ import json  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -49,6 +60,7 @@ from srcp_jax import mdp  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 from srcp_jax.agents import SACConfig  # noqa: E402
 from srcp_jax.training import checkpoint as ckpt  # noqa: E402
+from srcp_jax.training import distributed as dist  # noqa: E402
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, train  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -241,7 +253,26 @@ def main(argv=None):
     ap.add_argument("--cache-dir", default="data/trajectories", help="mjx: trajectory cache")
     ap.add_argument("--randomize", action="store_true", help="mjx: per-episode domain randomisation")
     ap.add_argument("--no-tqdm", action="store_true")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="data-parallel over this many devices (0: all; 1: single-device path)")
+    ap.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0 (jax.distributed)")
+    ap.add_argument("--num-processes", type=int, default=None, help="multi-host: number of processes")
+    ap.add_argument("--process-id", type=int, default=None, help="multi-host: this process's index")
     args = ap.parse_args(argv)
+    if args.devices < 0:
+        ap.error(f"--devices must be >= 0 (0: all devices), got {args.devices}")
+    multihost = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if any(multihost) and not all(multihost):
+        ap.error("multi-host needs all of --coordinator, --num-processes and --process-id")
+    if all(multihost):
+        if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
+            ap.error(f"--process-id must be in [0, --num-processes={args.num_processes}), got {args.process_id}")
+        dist.initialize(args.coordinator, args.num_processes, args.process_id)
+    main_process = dist.is_main_process()
+    sharded = args.devices != 1 or all(multihost)
+    if sharded:
+        if args.devices > jax.device_count():
+            ap.error(f"--devices {args.devices}: only {jax.device_count()} device(s) visible")
 
     for name in ("num_envs", "seeds", "steps", "train_trajectories", "eval_trajectories", "checkpoint_every"):
         v = getattr(args, name)
@@ -314,26 +345,38 @@ def main(argv=None):
     t0 = time.perf_counter()
     env, eval_env = build_envs(env_info)
     env_build_s = time.perf_counter() - t0
+    trainer_cls, trainer_kwargs = Pretrainer, {}
+    if sharded:
+        trainer_cls = dist.ShardedPretrainer
+        try:
+            trainer_kwargs = {"mesh": dist.make_mesh(args.devices or None)}
+            dist.check_divisible(pcfg if restored_cfgs is None else restored_cfgs[2], trainer_kwargs["mesh"].size)
+        except ValueError as e:
+            ap.error(str(e))
     if restored_cfgs is not None:
-        trainer = ckpt.trainer_for(restored_cfgs, env, eval_env, **mutable)
+        trainer = ckpt.trainer_for(restored_cfgs, env, eval_env, trainer_cls=trainer_cls,
+                                   trainer_kwargs=trainer_kwargs, **mutable)
         restored = ckpt.restore(args.checkpoint_dir, trainer=trainer)
-        state = restored.state
+        state = trainer.shard(restored.state) if sharded else restored.state
     else:
-        trainer = Pretrainer(env, sac_cfg, pcfg, eval_env)
+        trainer = trainer_cls(env, sac_cfg, pcfg, eval_env, **trainer_kwargs)
         state = None
     pcfg = trainer.pcfg
     print(f"env {kind}: {pcfg.num_envs} envs x {pcfg.num_seeds} seeds, {pcfg.total_env_steps} steps/seed, "
           f"batch {pcfg.batch_size}, {pcfg.updates_per_iteration} updates/iteration (utd {pcfg.utd:.4g}, each "
           f"transition replayed {pcfg.replay_ratio_samples:.1f}x), lr period {trainer.sac_cfg.lr_period_updates} "
-          f"updates, chunk {pcfg.env_steps_per_chunk} steps/seed")
+          f"updates, chunk {pcfg.env_steps_per_chunk} steps/seed"
+          + (f"; data parallel over {trainer.num_devices} devices, {jax.process_count()} process(es)" if sharded else ""))
 
     seeds = trainer.seeds()
     start_steps = 0 if state is None else trainer.env_steps(state)
-    logger = Logger(out, seeds, pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm)
+    logger = Logger(out, seeds, pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm) if main_process else None
     configs = ckpt.configs_of(trainer, env_info)
 
     def checkpoint_fn(st, steps):
-        if args.checkpoint_dir:
+        if sharded:  # every process takes part in the gather; process 0 writes
+            st = dist.gather_to_host(st.replace(replay=None) if args.no_replay_in_checkpoint else st)
+        if main_process:
             p = ckpt.save(args.checkpoint_dir, st, configs, include_replay=not args.no_replay_in_checkpoint,
                           env_steps=steps)
             (logger.bar.write if logger.bar else print)(f"checkpoint {p}")
@@ -342,7 +385,10 @@ def main(argv=None):
         res = train(trainer, state, progress_fn=logger, checkpoint_fn=checkpoint_fn if args.checkpoint_dir else None,
                     checkpoint_every=args.checkpoint_every, time_limit_s=args.time_limit_s, start_time=_T_START)
     finally:
-        logger.close()
+        if logger is not None:
+            logger.close()
+    if not main_process:
+        return None
 
     evals = read_evals(out)
     final = res.evals[-1][1] if res.evals else None

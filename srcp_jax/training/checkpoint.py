@@ -157,20 +157,30 @@ def _orbax():
     return ocp
 
 
-def _orbax_save(path: Path, flat: list[tuple[str, np.ndarray]]):
+def _checkpointer():
+    """An orbax PyTree checkpointer. In a multi-process JAX run (jax.distributed) it involves this
+    process only (no cross-process barriers): our checkpoints hold host numpy arrays, written by one
+    process (process 0, after gathering the state) and readable by every process on its own."""
     ocp = _orbax()
-    ckptr = ocp.PyTreeCheckpointer()
+    if jax.process_count() == 1:
+        return ocp.PyTreeCheckpointer()
+    pid = jax.process_index()
+    mo = ocp.options.MultiprocessingOptions(primary_host=pid, active_processes={pid})
+    return ocp.Checkpointer(ocp.PyTreeCheckpointHandler(multiprocessing_options=mo), multiprocessing_options=mo)
+
+
+def _orbax_save(path: Path, flat: list[tuple[str, np.ndarray]]):
+    ckptr = _checkpointer()
     ckptr.save(os.fspath(Path(path).absolute()), _nest([(k, v) for k, v in flat if v.size > 0]))
 
 
 def _orbax_restore(path: Path) -> dict[str, np.ndarray]:
     if not path.is_dir():
         raise CheckpointError(f"checkpoint {path} is missing (incomplete or deleted checkpoint)")
-    ocp = _orbax()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            nested = ocp.PyTreeCheckpointer().restore(os.fspath(Path(path).absolute()))
+            nested = _checkpointer().restore(os.fspath(Path(path).absolute()))
     except Exception as e:  # orbax / tensorstore raise many types for damaged files
         raise CheckpointError(f"checkpoint {path} could not be read (corrupt?): {type(e).__name__}: {e}") from e
     return {k: np.asarray(v) for k, v in _unnest(nested).items()}
@@ -399,14 +409,16 @@ def _check_trainer(trainer: Pretrainer, sac_cfg, pcfg, path):
                               "must keep: " + "; ".join(diff))
 
 
-def trainer_for(restored_cfgs, env, eval_env=None, **pcfg_overrides) -> Pretrainer:
-    """A Pretrainer that fits a checkpoint's configs (SACConfig used as trained)."""
+def trainer_for(restored_cfgs, env, eval_env=None, trainer_cls=None, trainer_kwargs=None,
+                **pcfg_overrides) -> Pretrainer:
+    """A Pretrainer (or `trainer_cls(env, sac_cfg, pcfg, eval_env, **trainer_kwargs)`, e.g. the
+    sharded one) that fits a checkpoint's configs (SACConfig used as trained)."""
     _, sac_cfg, pcfg, _, _, _ = restored_cfgs
     bad = sorted(set(pcfg_overrides) - set(RESUME_MUTABLE_FIELDS))
     if bad:
         raise ValueError(f"a resumed run may only change {RESUME_MUTABLE_FIELDS}, not {bad}")
     pcfg = dataclasses.replace(pcfg, lr_period_updates=sac_cfg.lr_period_updates, **pcfg_overrides)
-    return Pretrainer(env, sac_cfg, pcfg, eval_env)
+    return (trainer_cls or Pretrainer)(env, sac_cfg, pcfg, eval_env, **dict(trainer_kwargs or {}))
 
 
 def restore(directory: PathLike, env=None, *, trainer: Optional[Pretrainer] = None, step: Optional[int] = None,

@@ -584,7 +584,12 @@ def train(trainer: Pretrainer, state: Optional[PretrainState] = None, *,
         if time_limit_s is not None:
             per_chunk = max(chunk_times[-3:]) if chunk_times else 0.0
             reserve = 1.5 * per_chunk + eval_s + 1.5 * ckpt_s + 1.0
-            if time.perf_counter() - t_start + reserve > time_limit_s:
+            over = time.perf_counter() - t_start + reserve > time_limit_s
+            if jax.process_count() > 1:  # every process must stop at the same chunk: process 0 decides
+                from jax.experimental import multihost_utils  # noqa: PLC0415
+
+                over = bool(multihost_utils.broadcast_one_to_all(np.asarray(over)))
+            if over:
                 stopped = "time_limit"
                 break
         t0 = time.perf_counter()
