@@ -239,3 +239,18 @@ def test_cli_overrides():
         cli.apply_overrides(SACConfig(), PretrainConfig(), ["num_envs=0"])
     with pytest.raises(ValueError, match="policy must be one of"):
         cli.apply_overrides(SACConfig(), PretrainConfig(), ["policy=gauss"])
+
+
+def test_cli_rejects_bad_device_flags(capsys):
+    cli = _cli()
+    base = ["--env", "toy", "--num-envs", "6", "--steps", "100", "--out", "/nonexistent/never_written"]
+    cases = [(["--devices", "-1"], "--devices must be >= 0"),
+             (["--coordinator", "127.0.0.1:1234"], "needs all of --coordinator, --num-processes and --process-id"),
+             (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"],
+              "--process-id must be in [0, --num-processes=2)"),
+             (["--devices", "64"], "only 1 device(s) visible")]
+    for extra, msg in cases:
+        with pytest.raises(SystemExit) as e:
+            cli.main(base + extra)
+        assert e.value.code == 2
+        assert msg in capsys.readouterr().err, extra
