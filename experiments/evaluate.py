@@ -40,7 +40,7 @@ def load_set(spec: str, n, cache_dir: str):
         raise SystemExit(f"error: cannot load trajectory set {spec}: {e}") from None
 
 
-def load_corrector(path: str, seed_index: int):
+def load_corrector(path: str, seed_index: int, inference: str = "mode"):
     """A factory of per-episode ReferenceCorrectors (policy mode) from a pretraining or online
     checkpoint. The corrector runs the MDP config stored WITH the checkpoint (state scaling,
     a_max, filter), so a policy never runs with another scaling than it learned with."""
@@ -50,7 +50,7 @@ def load_corrector(path: str, seed_index: int):
         agent, mdp_cfg = policy_lib.load_agent_any(path, seed_index)
     except (OSError, ValueError, RuntimeError, IndexError, KeyError) as e:
         raise SystemExit(f"error: cannot load policy checkpoint {path}: {e}") from None
-    return lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=True)
+    return lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=inference)
 
 
 def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "baseline") -> None:
@@ -97,6 +97,8 @@ def main(argv=None):
     ap.add_argument("--policy", default=None,
                     help="checkpoint directory of a trained agent: evaluate baseline + SRCP (policy mode)")
     ap.add_argument("--policy-seed-index", type=int, default=0, help="which seed of a multi-seed checkpoint")
+    ap.add_argument("--inference", choices=("mode", "mean"), default="mode",
+                    help="the policy's action at inference: the Beta mode (paper) or its mean (beyond the paper)")
     args = ap.parse_args(argv)
 
     trajs = load_set(args.trajectories, args.n, args.cache_dir)
@@ -107,8 +109,8 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     corrector_factory, label = None, args.controller
     if args.policy:
-        corrector_factory = load_corrector(args.policy, args.policy_seed_index)
-        label = args.controller + "+SRCP"
+        corrector_factory = load_corrector(args.policy, args.policy_seed_index, args.inference)
+        label = args.controller + "+SRCP" + ("" if args.inference == "mode" else "_mean")
     entries, cols = [], {}
     for payload in args.payload:
         t0 = time.time()
@@ -127,7 +129,7 @@ def main(argv=None):
             bar.close()
         wall = time.time() - t0
         summ.update({"payload_kg": payload, "hidden_seed": args.hidden_seed, "controller": label,
-                     "policy_checkpoint": args.policy,
+                     "policy_checkpoint": args.policy, "inference": args.inference if args.policy else None,
                      "trajectory_set": args.trajectories, "wallclock_s": wall})
         entries.append(summ)
         cols[f"{label} {payload:g} kg"] = summ

@@ -487,6 +487,11 @@ def test_act_sample_and_mode(paper_agent):
     mode = sac.act(ag, obs, None, deterministic=True)
     dist = sac.apply_policy(cfg, ag.actor_params, obs)
     np.testing.assert_allclose(np.asarray(mode), np.asarray(D.beta_mode(dist.alpha, dist.beta)))
+    np.testing.assert_array_equal(np.asarray(sac.act(ag, obs, None, deterministic="mode")), np.asarray(mode))
+    mean = sac.act(ag, obs, None, deterministic="mean")  # alpha / (alpha + beta)
+    np.testing.assert_allclose(np.asarray(mean), np.asarray(dist.alpha / (dist.alpha + dist.beta)), rtol=1e-6)
+    with pytest.raises(ValueError, match="'mode' or 'mean'"):
+        sac.act(ag, obs, None, deterministic="median")
     single = sac.act(ag, obs[0], None, deterministic=True)
     assert single.shape == (cfg.action_size,)
     np.testing.assert_allclose(np.asarray(single), np.asarray(mode[0]), rtol=1e-6)

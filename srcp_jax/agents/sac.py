@@ -371,8 +371,10 @@ def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int, 
 
 
 @functools.partial(jax.jit, static_argnames=("deterministic", "cfg"))
-def act(agent_or_actor_params, obs, rng, deterministic: bool = False, cfg: SACConfig | None = None):
-    """Action u in [0, 1]^action_size: a sample (training) or the mode (deterministic inference).
+def act(agent_or_actor_params, obs, rng, deterministic: bool | str = False, cfg: SACConfig | None = None):
+    """Action u in [0, 1]^action_size: a sample (training, deterministic=False), the mode
+    (deterministic=True or "mode": the paper's inference) or the mean (deterministic="mean", an
+    inference variant beyond the paper: never at a bound, so no bang-bang correction).
 
     Pass an `SACAgent`, or actor params together with `cfg`. `obs` may be (obs_size,) or batched.
     """
@@ -384,6 +386,10 @@ def act(agent_or_actor_params, obs, rng, deterministic: bool = False, cfg: SACCo
             raise ValueError("act(actor_params, ...) needs cfg=SACConfig(...)")
         actor_params = agent_or_actor_params
     dist = apply_policy(cfg, actor_params, obs)
+    if isinstance(deterministic, str):
+        if deterministic not in ("mode", "mean"):
+            raise ValueError(f"deterministic must be a bool, 'mode' or 'mean', got {deterministic!r}")
+        return dist.mode() if deterministic == "mode" else dist.mean()
     if deterministic:
         return dist.mode()
     return dist.sample(_raw_key(rng))
