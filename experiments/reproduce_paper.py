@@ -96,7 +96,7 @@ def eval_worker(spec: dict) -> dict:
     step_fn = None
     if spec.get("policy"):
         agent, mdp_cfg = policy_lib.load_agent_any(spec["policy"])
-        step_fn = policy_lib.make_policy_step(agent.cfg, mdp_cfg, True)
+        step_fn = policy_lib.make_policy_step(agent.cfg, mdp_cfg, spec.get("inference", "mode"))
         am = np.asarray(mdp.a_max(mdp_cfg))
     per, sm, lat, keep = [], [], [], {}
     t0 = time.perf_counter()
@@ -167,6 +167,8 @@ def pooled(entries: list[dict]) -> dict:
         "aborts_per_100": 100.0 * sum(e["aborts"] for e in entries) / sum(e["n_trajectories"] for e in entries),
         "smoothness": {k: float(np.mean([e["smoothness"][k] for e in entries])) for k in entries[0]["smoothness"]},
     }
+    if all("per_joint_vel_error" in e for e in entries):
+        col["vel_error_sum_rad_s"] = float(np.mean([np.sum(e["per_joint_vel_error"]) for e in entries]))
     if all("inference_latency_ms" in e for e in entries):
         col["inference_latency_ms_mean"] = float(np.mean([e["inference_latency_ms"]["mean"] for e in entries]))
     return col
@@ -303,6 +305,9 @@ def build_parser():
     ap.add_argument("--ilc-json", default="results/baseline_ilc/ilc_eval.json")
     ap.add_argument("--online-arg", action="append", default=[], help="extra flag for every online.py run")
     ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--mean-inference", action="store_true",
+                    help="also evaluate every policy with the Beta MEAN as its action (beyond the paper; the "
+                         "tables' main columns stay the mode), at the default hidden seed")
     ap.add_argument("--no-tqdm", action="store_true")
     return ap
 
@@ -423,6 +428,9 @@ def main(argv=None):
                 for s in range(cfg["seeds"]):
                     specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}",
                                       policy=os.path.join(work, "runs", f"{m}_s{s}", "ckpt")))
+                    if args.mean_inference and hs == args.hidden_seed:
+                        specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}_mean", inference="mean",
+                                          policy=os.path.join(work, "runs", f"{m}_s{s}", "ckpt")))
     for sp in specs:  # a result is reused only for the same spec and the same final checkpoint
         if sp.get("policy"):
             sp["checkpoint_step"] = open(os.path.join(sp["policy"], "latest")).read().strip()
@@ -465,17 +473,21 @@ def main(argv=None):
                     cols["ILC (privileged: practises on the test trajectory)"] = e
         for m in methods:
             cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in range(cfg["seeds"])])
+        if args.mean_inference:
+            for m in methods:
+                cols[LABELS[m] + " (Beta mean; beyond the paper)"] = pooled(
+                    [evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in range(cfg["seeds"])])
         base_sum, base_ee = cols["baseline (ID)"]["sum_error_1e-2rad"], cols["baseline (ID)"]["ee_error_cm"]
         tables.append(f"### Payload {p:g} kg (hidden seed {hs}, {cfg['test_n']} test trajectories, "
                       f"{cfg['seeds']} seed(s))\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
                       + ev.format_table1(cols) + "\n\nTable II: EE position error, cm\n\n" + ev.format_table2(cols))
-        smooth = ["| controller | jerk RMS (rad/s³) | at bound | clipped | max |q_f − q_r| (rad) | aborts / 100 |",
-                  "|---|---|---|---|---|---|"]
+        smooth = ["| controller | Σ mean |q̇ error| (rad/s) | jerk RMS (rad/s³) | at bound | clipped | max |q_f − q_r| (rad) | aborts / 100 |",
+                  "|---|---|---|---|---|---|---|"]
         for name, c in cols.items():
             if "smoothness" not in c:
                 continue
             sm = c["smoothness"]
-            smooth.append(f"| {name} | {sm.get('jerk_rms', float('nan')):.1f} | {sm.get('fraction_at_bound', float('nan')):.3f} | "
+            smooth.append(f"| {name} | {c.get('vel_error_sum_rad_s', float('nan')):.2f} | {sm.get('jerk_rms', float('nan')):.1f} | {sm.get('fraction_at_bound', float('nan')):.3f} | "
                           f"{sm.get('fraction_clipped', float('nan')):.3f} | {sm.get('max_correction_rad', 0):.3f} | "
                           f"{c.get('aborts_per_100', float('nan')):.1f} |")
         tables.append("Smoothness and safety (commanded reference)\n\n" + "\n".join(smooth))
@@ -495,6 +507,14 @@ def main(argv=None):
             entry["real_time_factor"] = [x["real_time_factor"] for x in sums]
             entry["final_alpha"] = [x["final_alpha"] for x in sums]
             entry["inference_latency_ms_mean"] = c.get("inference_latency_ms_mean")
+            entry[f"payload_{p:g}"]["vel_error_sum_rad_s"] = c.get("vel_error_sum_rad_s")
+            if args.mean_inference:
+                cm = cols[LABELS[m] + " (Beta mean; beyond the paper)"]
+                entry[f"payload_{p:g}"]["mean_inference"] = {
+                    "sum_error_1e-2rad": cm["sum_error_across_seeds"], "ee_error_cm": cm["ee_error_across_seeds"],
+                    "improvement_x": base_sum / cm["sum_error_1e-2rad"], "ee_improvement_x": base_ee / cm["ee_error_cm"],
+                    "vel_error_sum_rad_s": cm.get("vel_error_sum_rad_s"), "aborts_per_100": cm["aborts_per_100"],
+                    "smoothness": cm["smoothness"]}
             if len(hidden_seeds) > 1:
                 hs2 = hidden_seeds[1]
                 b2 = evals[f"baseline_h{hs2}_p{p:g}"]["sum_error_1e-2rad"]

@@ -65,7 +65,7 @@ def test_pipeline_end_to_end_tiny_and_notebooks(tmp_path):
     cmd = [sys.executable, str(ROOT / "experiments" / "reproduce_paper.py"), "--preset", "quick", "--episodes", "3",
            "--ii-episodes", "3", "--test-n", "2", "--eval-every", "0", "--eval-trajectories", "1", "--jobs", "2",
            "--coarse-sim", str(ROOT / "models" / "coarse_sim_h0_p0"), "--out", str(out), "--runs-dir", str(work),
-           "--online-arg=--max-train-length=80", "--online-arg=--train-trajectories=16", "--no-tqdm"]
+           "--online-arg=--max-train-length=80", "--online-arg=--train-trajectories=16", "--mean-inference", "--no-tqdm"]
     r = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
                        timeout=1200)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -74,9 +74,13 @@ def test_pipeline_end_to_end_tiny_and_notebooks(tmp_path):
         x = s["methods"][m]["payload_0"]
         assert x["improvement_x"] == pytest.approx(x["baseline_sum_error_1e-2rad"] / x["sum_error_1e-2rad"]["mean"])
         assert len(s["methods"][m]["trajectories_to_2x"]) == 1
+        mi = x["mean_inference"]  # --mean-inference: the Beta mean as the action, same baseline
+        assert mi["improvement_x"] == pytest.approx(x["baseline_sum_error_1e-2rad"] / mi["sum_error_1e-2rad"]["mean"])
+        assert 0.0 <= mi["smoothness"]["fraction_at_bound"] <= 1.0
+        assert x["vel_error_sum_rad_s"] > 0
     for f in ("tables.md", "fig3_tracking.png", "fig4_learning_curves.png"):
         assert (out / f).stat().st_size > 0
     md = (out / "tables.md").read_text()
-    assert "Table I" in md and "B+SRCP+InformedInit" in md and "position PD" in md and "velocity PD" in md
+    assert "Table I" in md and "B+SRCP+InformedInit" in md and "B+SRCP (Beta mean; beyond the paper)" in md and "position PD" in md and "velocity PD" in md
     _exec_notebook(ROOT / "notebooks" / "reproduce_paper.ipynb", {"SRCP_RESULTS": str(out)})
     _exec_notebook(ROOT / "notebooks" / "baseline_eval.ipynb", {})
