@@ -236,3 +236,112 @@ def transitions(ds: tr.TrajectorySet, indices=None) -> tuple[np.ndarray, np.ndar
         X.append(np.concatenate([p_o[:-1], p_f], -1))
         Y.append(p_o[1:])
     return np.concatenate(X).astype(np.float32), np.concatenate(Y).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------
+# The same recorder on a vectorised JAX env (the MJX env, at scale on a GPU)
+# ------------------------------------------------------------------------------------------------
+
+
+def ou_actions(L: int, correction_scale: float, seed: int, i: int, tau_range=(0.1, 2.0),
+               dt: float = mdp.MDPConfig().dt) -> tuple[np.ndarray, float, float]:
+    """(u (L, 14), amplitude, tau): the raw actions `record_one` sends on trajectory i of length L
+    (rows 0 .. L-2 used; row L-1 = 0.5), drawn from the same random stream (seed, i), so the
+    robot recorder and `record_env` apply identical corrections to the same trajectory."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(i), 0xD7A]))
+    amp = rng.uniform(0.0, correction_scale)
+    lo, hi = np.log(tau_range[0]), np.log(tau_range[1])
+    tau = float(np.exp(rng.uniform(lo, hi)))
+    u = np.full((L, mdp.ACTION_SIZE), 0.5)
+    if correction_scale > 0.0:
+        rho = math.exp(-dt / tau)
+        z = rng.standard_normal(mdp.ACTION_SIZE)
+        for t in range(L - 1):
+            u[t] = 0.5 + 0.5 * amp * np.tanh(z)
+            z = rho * z + math.sqrt(1.0 - rho ** 2) * rng.standard_normal(mdp.ACTION_SIZE)
+    return u, float(amp if correction_scale > 0.0 else 0.0), tau
+
+
+def record_env(env, trajs: tr.TrajectorySet, n: Optional[int] = None, correction_scale: float = 1.0,
+               seed: int = 0, *, batch_size: int = 1024, tau_range=(0.1, 2.0), env_seed: int = 0,
+               robot_info: Optional[dict] = None, out=None,
+               progress: Optional[Callable[[int, int], None]] = None) -> tr.TrajectorySet:
+    """`record` on a vectorised JAX env (e.g. `MJXEnv`) whose trajectory bank is `trajs` (bank index
+    i = trajectory i): batches of `batch_size` trajectories, reset to their index and stepped with
+    the raw actions of `ou_actions` through `env.step` (the env applies `mdp.apply_action` itself),
+    inside one jitted `lax.scan` per batch. Same dataset format and metadata as `record` (plus
+    'env_seed'); the readings are the env's encoder readings (its own noise / randomisation as
+    configured). Steps after an episode's end are computed but replaced by padding, as in `record`."""
+    n = len(trajs) if n is None else int(n)
+    if n < 1 or n > len(trajs):
+        raise ValueError(f"n must be in [1, {len(trajs)}] (the trajectory set's size), got {n}")
+    if not 0.0 <= correction_scale <= 1.0:
+        raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
+    if not 0.0 < tau_range[0] <= tau_range[1]:
+        raise ValueError(f"tau_range must be 0 < lo <= hi, got {tau_range}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    bank_len = np.asarray(env.bank_len)
+    if bank_len.shape[0] < n or not np.array_equal(bank_len[:n], np.asarray(trajs.lengths[:n])):
+        raise ValueError("the env's trajectory bank must be the set's trajectories (same lengths, same order)")
+    mdp_cfg = env.mdp_cfg
+    T = trajs.t_max
+
+    @jax.jit
+    def run(keys, idx, u):  # u: (B, T, 14)
+        s0 = jax.vmap(env.reset)(keys, idx)
+
+        def body(s, u_t):
+            s = jax.vmap(env.step)(s, u_t)
+            return s, (s.hist.p_o[:, 2], s.seg[2], s.seg[3], s.terminal, s.truncated)
+
+        _, ys = jax.lax.scan(body, s0, jnp.swapaxes(u, 0, 1)[: T - 1])
+        return s0.hist.p_o[:, 2], ys
+
+    rows = {k: [] for k in EXTRA_KEYS}
+    key = jax.random.PRNGKey(env_seed)
+    for b0 in range(0, n, batch_size):
+        idx = np.arange(b0, min(b0 + batch_size, n))
+        pad = batch_size - len(idx) if n > batch_size else 0  # one compiled shape for every batch
+        idx_run = np.concatenate([idx, np.full(pad, idx[-1])])
+        U, amps, taus = np.full((len(idx_run), T, mdp.ACTION_SIZE), 0.5), [], []
+        for j, i in enumerate(idx):
+            L = int(trajs.lengths[i])
+            u, a, tau = ou_actions(L, correction_scale, seed, i, tau_range, mdp_cfg.dt)
+            U[j, :L] = u
+            amps.append(a)
+            taus.append(tau)
+        keys = jax.vmap(lambda k: jax.random.fold_in(key, k))(jnp.asarray(idx_run, jnp.uint32))
+        p0, (p_o, q_f, qd_f, term, trunc) = jax.device_get(run(keys, jnp.asarray(idx_run, jnp.int32),
+                                                               jnp.asarray(U, jnp.float32)))
+        for j, i in enumerate(idx):
+            L = int(trajs.lengths[i])
+            done = np.asarray(term[:, j]) | np.asarray(trunc[:, j])
+            k = int(np.argmax(done[: L - 1])) if done[: L - 1].any() else L - 2
+            n_reached, aborted = k + 2, bool(term[k, j])
+            obs = np.concatenate([p0[j][None], p_o[:, j]], 0)  # (T, 14): row 0 after reset
+            cmd_q = np.concatenate([trajs.q[i, :1], q_f[:, j]], 0)
+            cmd_qd = np.concatenate([trajs.qd[i, :1], qd_f[:, j]], 0)
+            for name, a in (("q_obs", obs[:, :7]), ("qd_obs", obs[:, 7:]), ("q_cmd", cmd_q), ("qd_cmd", cmd_qd)):
+                a = np.asarray(a, np.float64).copy()
+                a[L:] = a[L - 1]
+                rows[name].append(_pad_last(a, n_reached))
+            u = U[j].copy()
+            rows["u"].append(u)
+            rows["n_reached"].append(n_reached)
+            rows["aborted"].append(aborted)
+            rows["amplitude"].append(amps[j])
+            rows["tau"].append(taus[j])
+        if progress:
+            progress(int(idx[-1]) + 1, n)
+    ds = trajs.subset(np.arange(n))
+    ds.extras = dict(ds.extras)
+    for k in EXTRA_KEYS:
+        ds.extras[k] = np.stack(rows[k])
+    settings = _settings(n, correction_scale, seed, tau_range, mdp_cfg, dict(robot_info or {}, env_seed=env_seed))
+    ds.metadata["dynamics_data"] = dict(settings, n_aborted=int(ds.extras["aborted"].sum()),
+                                        source_trajectories=trajs.metadata.get("standard_set", {}))
+    if out is not None:
+        out = Path(out)
+        ds.save(out if out.suffix == ".npz" else out.with_suffix(".npz"))
+    return ds

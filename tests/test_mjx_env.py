@@ -191,3 +191,42 @@ def test_step_compiles_once(mjx_episode, abort_transition, jitted):
     # 11 episode steps + 1 abort step, from reset states and from step states: one trace.
     assert traces["step"] == 1, traces
     assert traces["reset"] == 1, traces
+
+
+def test_dynamics_recorder_on_the_env_matches_the_robot_recorder(env, bank):
+    """srcp_jax.dynamics_data.record_env (the recorder on the vectorised env) on the module's bank:
+    the same random corrections as the robot recorder (same seed), readings equal to the CPU
+    robot's within the parity tolerance, and the forced-abort trajectory flagged and padded."""
+    from srcp_jax import dynamics_data as dd
+    from srcp_jax import trajectories as tr
+
+    bq, bqd, blen = bank
+    N, T = bq.shape[:2]
+    z = np.zeros
+    trajs = tr.TrajectorySet(q=bq, qd=bqd, qdd=z(bq.shape), lengths=blen.astype(np.int64),
+                             mask=np.ones((N, T), bool), n_waypoints=np.full(N, 2), waypoints_q=z((N, 2, 7)),
+                             waypoint_steps=z((N, 2), np.int64), waypoint_pos=z((N, 2, 3)), waypoint_rot=z((N, 2, 3, 3)),
+                             metadata={"config": {"dt": 0.05}})
+    ds = dd.record_env(env, trajs, n=3, correction_scale=1.0, seed=7, batch_size=3)
+    e = ds.extras
+    assert e["q_obs"].shape == (3, T, 7) and ds.metadata["dynamics_data"]["n_aborted"] == 1
+    assert e["aborted"].tolist() == [False, False, True] and e["n_reached"].tolist() == [T, T, 2]
+    np.testing.assert_allclose(e["q_obs"][2, 2:], np.repeat(e["q_obs"][2, 1:2], T - 2, 0))  # padded after abort
+
+    class NoSettle:  # the env starts at equilibrium without settling; so does this robot
+        def __init__(self):
+            self.r = rr.RealRobot(hidden_seed=None)
+
+        def reset(self, q0):
+            return self.r.reset(q0, settle_s=0.0)
+
+        def step(self, q, qd):
+            return self.r.step(q, qd)
+
+    ref = dd.record_one(NoSettle(), trajs, 0, 1.0, 7)
+    np.testing.assert_array_equal(e["u"][0], ref["u"])  # identical corrections
+    assert e["amplitude"][0] == pytest.approx(float(ref["amplitude"])) and e["amplitude"][0] > 0
+    np.testing.assert_allclose(e["q_cmd"][0], ref["q_cmd"], atol=1e-5)
+    np.testing.assert_allclose(e["q_obs"][0], ref["q_obs"], atol=OBS_TOL)
+    np.testing.assert_allclose(e["qd_obs"][0], ref["qd_obs"], atol=20 * OBS_TOL)
+    assert np.abs(ref["q_obs"][-1] - ref["q_obs"][0]).max() > 0.05  # the arm moved
