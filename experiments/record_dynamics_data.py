@@ -6,6 +6,12 @@ corrections through the MDP's action path (srcp_jax.dynamics_data).
         --correction-scale 1.0 --out data/dynamics/real_h0_p0.npz
 
 Interrupted runs resume from <out>.parts/ (same settings); at most the trajectory in flight is lost.
+
+The same recorder on the vectorised MJX env (nominal model, or per-episode domain randomisation
+with --randomize), at scale on a GPU, for comparison with the real-robot data (same random
+corrections per trajectory index and seed, same format):
+
+    python experiments/record_dynamics_data.py --env mjx --n 4096 --batch-size 1024 --out data/dynamics/mjx_n4096.npz
 """
 
 from __future__ import annotations
@@ -33,7 +39,18 @@ def main(argv=None):
     ap.add_argument("--run", type=int, default=0, help="which 'train' standard set")
     ap.add_argument("--cache-dir", default="data/trajectories")
     ap.add_argument("--out", default="data/dynamics/real_h0_p0.npz")
+    ap.add_argument("--env", choices=("real", "mjx"), default="real", help="real: the CPU real robot; mjx: the MJX env")
+    ap.add_argument("--batch-size", type=int, default=1024, help="--env mjx: trajectories per jitted batch")
+    ap.add_argument("--randomize", action="store_true", help="--env mjx: per-episode domain randomisation")
     args = ap.parse_args(argv)
+    if args.n < 1:
+        ap.error(f"--n must be positive, got {args.n}")
+    if not 0.0 <= args.correction_scale <= 1.0:
+        ap.error(f"--correction-scale must be in [0, 1], got {args.correction_scale}")
+    if args.batch_size < 1:
+        ap.error(f"--batch-size must be positive, got {args.batch_size}")
+    if args.env == "mjx" and (args.payload != 0.0 or args.hidden_seed != 0):
+        ap.error("--env mjx records the nominal (or randomised) model: --payload / --hidden-seed are real-robot flags")
     trajs = tr.standard_set("train", n=args.n, cache_dir=args.cache_dir, run=args.run)
     info = {"class": "RealRobot", "hidden_seed": args.hidden_seed, "payload_kg": args.payload}
     t0 = time.perf_counter()
@@ -42,9 +59,18 @@ def main(argv=None):
         if i % 10 == 0 or i == n:
             print(f"  {i}/{n} trajectories ({time.perf_counter() - t0:.0f} s)", flush=True)
 
-    ds = dd.record(lambda: rr.RealRobot(hidden_seed=args.hidden_seed, payload_kg=args.payload), trajs, args.n,
-                   args.correction_scale, args.seed, out=args.out, tau_range=tuple(args.tau_range),
-                   robot_info=info, progress=progress)
+    if args.env == "mjx":
+        from srcp_jax.envs.mjx_env import MJXEnv, RandomizationConfig
+
+        rand = RandomizationConfig(enabled=bool(args.randomize))
+        env = MJXEnv(trajs.q, trajs.qd, trajs.lengths, randomization=rand)
+        info = {"class": "MJXEnv", "randomize": bool(args.randomize)}
+        ds = dd.record_env(env, trajs, args.n, args.correction_scale, args.seed, batch_size=args.batch_size,
+                           tau_range=tuple(args.tau_range), robot_info=info, out=args.out, progress=progress)
+    else:
+        ds = dd.record(lambda: rr.RealRobot(hidden_seed=args.hidden_seed, payload_kg=args.payload), trajs, args.n,
+                       args.correction_scale, args.seed, out=args.out, tau_range=tuple(args.tau_range),
+                       robot_info=info, progress=progress)
     n_tr = int((ds.extras["n_reached"] - 1).sum())
     print(f"wrote {args.out}: {len(ds)} trajectories, {n_tr} transitions, "
           f"{int(ds.extras['aborted'].sum())} aborted, {time.perf_counter() - t0:.1f} s")
