@@ -37,6 +37,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="seed of the random correction process")
     ap.add_argument("--tau-range", type=float, nargs=2, default=(0.1, 2.0), metavar=("LO", "HI"))
     ap.add_argument("--run", type=int, default=0, help="which 'train' standard set")
+    ap.add_argument("--set-size", type=int, default=None,
+                    help="size of the 'train' standard set to take the first --n references from (default --n)")
     ap.add_argument("--cache-dir", default="data/trajectories")
     ap.add_argument("--out", default="data/dynamics/real_h0_p0.npz")
     ap.add_argument("--env", choices=("real", "mjx"), default="real", help="real: the CPU real robot; mjx: the MJX env")
@@ -51,7 +53,10 @@ def main(argv=None):
         ap.error(f"--batch-size must be positive, got {args.batch_size}")
     if args.env == "mjx" and (args.payload != 0.0 or args.hidden_seed != 0):
         ap.error("--env mjx records the nominal (or randomised) model: --payload / --hidden-seed are real-robot flags")
-    trajs = tr.standard_set("train", n=args.n, cache_dir=args.cache_dir, run=args.run)
+    set_size = args.n if args.set_size is None else args.set_size
+    if set_size < args.n:
+        ap.error(f"--set-size {set_size} is smaller than --n {args.n}")
+    trajs = tr.standard_set("train", n=set_size, cache_dir=args.cache_dir, run=args.run)
     info = {"class": "RealRobot", "hidden_seed": args.hidden_seed, "payload_kg": args.payload}
     t0 = time.perf_counter()
 

@@ -1,0 +1,71 @@
+"""Compare two dynamics datasets recorded with the same random corrections (same --seed, same
+training references), e.g. the real robot's and the MJX env's: the sim-to-real gap under identical
+commands, per joint.
+
+    python experiments/compare_dynamics_data.py --a data/dynamics/real_h0_p0.npz \\
+        --b data/dynamics/mjx_n2000.npz --out results/dynamics_data_comparison.json
+
+For every trajectory index present in both (and with identical raw actions u, checked), over the
+points both reached: RMS of q_obs(a) - q_obs(b) and of qd_obs(a) - qd_obs(b) per joint, and the
+same for the one-step change (q_obs(t+1) - q_obs(t)), which is what a coarse simulator predicts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from srcp_jax import dynamics_data as dd  # noqa: E402
+from srcp_jax import provenance  # noqa: E402
+
+
+def compare(a, b) -> dict:
+    ea, eb = a.extras, b.extras
+    n = min(len(a), len(b))
+    if n == 0:
+        raise ValueError("no common trajectories")
+    if not np.array_equal(np.asarray(a.lengths[:n]), np.asarray(b.lengths[:n])):
+        raise ValueError("the datasets' first trajectories differ (different reference sets?)")
+    if not np.allclose(ea["u"][:n], eb["u"][:n]):
+        raise ValueError("the datasets' random corrections differ (different --seed / --correction-scale?)")
+    dq, dqd, ddq = [], [], []
+    for i in range(n):
+        m = int(min(ea["n_reached"][i], eb["n_reached"][i]))
+        if m < 2:
+            continue
+        dq.append(ea["q_obs"][i, :m] - eb["q_obs"][i, :m])
+        dqd.append(ea["qd_obs"][i, :m] - eb["qd_obs"][i, :m])
+        ddq.append(np.diff(ea["q_obs"][i, :m], axis=0) - np.diff(eb["q_obs"][i, :m], axis=0))
+    rms = lambda x: np.sqrt(np.mean(np.concatenate(x) ** 2, axis=0))  # noqa: E731
+    return {"n_trajectories": n, "points": int(sum(len(x) for x in dq)),
+            "q_rms_1e-3rad": (1e3 * rms(dq)).tolist(), "qd_rms_rad_s": rms(dqd).tolist(),
+            "one_step_dq_rms_1e-3rad": (1e3 * rms(ddq)).tolist(),
+            "aborted": {"a": int(np.sum(ea["aborted"][:n])), "b": int(np.sum(eb["aborted"][:n]))}}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--a", required=True)
+    ap.add_argument("--b", required=True)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    try:
+        a, b = dd.load(args.a), dd.load(args.b)
+        res = compare(a, b)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    cfg = {"a": args.a, "b": args.b, "a_meta": a.metadata["dynamics_data"], "b_meta": b.metadata["dynamics_data"]}
+    provenance.write_json(args.out, {**res, "config": cfg, **provenance.provenance(cfg, {})})
+    print(f"{res['n_trajectories']} common trajectories, {res['points']} points")
+    print("q RMS (1e-3 rad):       " + " ".join(f"{x:6.2f}" for x in res["q_rms_1e-3rad"]))
+    print("one-step Δq RMS (1e-3):  " + " ".join(f"{x:6.2f}" for x in res["one_step_dq_rms_1e-3rad"]))
+    print("q̇ RMS (rad/s):          " + " ".join(f"{x:6.3f}" for x in res["qd_rms_rad_s"]))
+
+
+if __name__ == "__main__":
+    main()
