@@ -97,6 +97,15 @@ def _pad_last(a: np.ndarray, n: int) -> np.ndarray:
     return a
 
 
+def _check_args(n: int, set_size: int, correction_scale: float, tau_range) -> None:
+    if n < 1 or n > set_size:
+        raise ValueError(f"n must be in [1, {set_size}] (the trajectory set's size), got {n}")
+    if not 0.0 <= correction_scale <= 1.0:
+        raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
+    if not 0.0 < tau_range[0] <= tau_range[1]:
+        raise ValueError(f"tau_range must be 0 < lo <= hi, got {tau_range}")
+
+
 def _settings(n, correction_scale, seed, tau_range, mdp_cfg, robot_info) -> dict:
     return {"version": VERSION, "n": int(n), "correction_scale": float(correction_scale), "seed": int(seed),
             "tau_range_s": [float(tau_range[0]), float(tau_range[1])],
@@ -165,12 +174,7 @@ def record(robot_factory: Callable[[], object], trajs: tr.TrajectorySet, n: int 
     """Record n trajectories (module docstring). robot_factory() builds the robot once; robot_info
     (e.g. {'hidden_seed': 0, 'payload_kg': 0.0}: the arguments the user gave) goes to the metadata.
     With `out`, finished trajectories are saved as parts and the assembled set is saved to `out`."""
-    if n < 1 or n > len(trajs):
-        raise ValueError(f"n must be in [1, {len(trajs)}] (the trajectory set's size), got {n}")
-    if not 0.0 <= correction_scale <= 1.0:
-        raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
-    if not 0.0 < tau_range[0] <= tau_range[1]:
-        raise ValueError(f"tau_range must be 0 < lo <= hi, got {tau_range}")
+    _check_args(n, len(trajs), correction_scale, tau_range)
     settings = _settings(n, correction_scale, seed, tau_range, mdp_cfg, robot_info)
     settings_json = json.dumps(settings, sort_keys=True)
     parts_dir = None
@@ -273,12 +277,7 @@ def record_env(env, trajs: tr.TrajectorySet, n: Optional[int] = None, correction
     'env_seed'); the readings are the env's encoder readings (its own noise / randomisation as
     configured). Steps after an episode's end are computed but replaced by padding, as in `record`."""
     n = len(trajs) if n is None else int(n)
-    if n < 1 or n > len(trajs):
-        raise ValueError(f"n must be in [1, {len(trajs)}] (the trajectory set's size), got {n}")
-    if not 0.0 <= correction_scale <= 1.0:
-        raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
-    if not 0.0 < tau_range[0] <= tau_range[1]:
-        raise ValueError(f"tau_range must be 0 < lo <= hi, got {tau_range}")
+    _check_args(n, len(trajs), correction_scale, tau_range)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     bank_len = np.asarray(env.bank_len)
@@ -327,6 +326,7 @@ def record_env(env, trajs: tr.TrajectorySet, n: Optional[int] = None, correction
                 a[L:] = a[L - 1]
                 rows[name].append(_pad_last(a, n_reached))
             u = U[j].copy()
+            u[n_reached - 1:] = 0.5  # as record_one: rows after the last sent command are unused
             rows["u"].append(u)
             rows["n_reached"].append(n_reached)
             rows["aborted"].append(aborted)
