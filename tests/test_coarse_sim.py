@@ -189,3 +189,32 @@ def test_pretrain_runs_on_learned_env(env):
     res = train(Pretrainer(env, SACConfig(), pcfg, env))
     assert res.stopped == "done" and res.env_steps == 400
     assert np.isfinite(np.asarray(res.evals[-1][1]["eval/reward"])).all()
+
+
+def test_ou_actions_are_the_recorders_corrections_and_datasets_compare(refs):
+    """dynamics_data.ou_actions reproduces record_one's corrections (the env recorder relies on it);
+    experiments/compare_dynamics_data.compare: zero gap for identical data, a positive per-joint gap
+    between two robots under identical commands, and a clear error when the corrections differ."""
+    import importlib.util
+    import os
+
+    a = dd.record(lambda: rr.RealRobot(hidden_seed=0), refs, 2, 1.0, 3)
+    b = dd.record(lambda: rr.RealRobot(hidden_seed=1), refs, 2, 1.0, 3)
+    for i in range(2):
+        L = int(refs.lengths[i])
+        u, amp, tau = dd.ou_actions(L, 1.0, 3, i)
+        np.testing.assert_array_equal(a.extras["u"][i, :L], u)
+        assert amp == a.extras["amplitude"][i] and tau == a.extras["tau"][i]
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments",
+                        "compare_dynamics_data.py")
+    spec = importlib.util.spec_from_file_location("compare_dynamics_data", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    same = mod.compare(a, a)
+    assert same["n_trajectories"] == 2 and max(same["q_rms_1e-3rad"]) == 0.0
+    gap = mod.compare(a, b)
+    assert len(gap["q_rms_1e-3rad"]) == 7 and min(gap["q_rms_1e-3rad"]) > 0.0
+    assert gap["points"] == int(refs.lengths[:2].sum())
+    other = dd.record(lambda: rr.RealRobot(hidden_seed=0), refs, 2, 1.0, 4)
+    with pytest.raises(ValueError, match="random corrections differ"):
+        mod.compare(a, other)
