@@ -39,12 +39,7 @@ from srcp_jax.agents import SACConfig  # noqa: E402
 from srcp_jax.training import distributed as dist  # noqa: E402
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer  # noqa: E402
 
-
-def positive(s: str) -> int:
-    v = int(s)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive int, got {s}")
-    return v
+from cli_types import positive_int  # noqa: E402  (experiments/cli_types.py)
 
 
 def env_info_of(kind: str, cache_dir: str) -> dict:
@@ -91,13 +86,13 @@ def measure(trainer: Pretrainer, chunks: int) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", choices=("toy", "mjx"), default="mjx")
-    ap.add_argument("--devices", type=positive, nargs="+", default=[1, 2, 4, 8])
-    ap.add_argument("--envs-per-device", type=positive, default=2048)
-    ap.add_argument("--batch-per-device", type=positive, default=4096)
-    ap.add_argument("--replay-per-device", type=positive, default=262_144)
-    ap.add_argument("--updates-per-iteration", type=positive, default=32)
-    ap.add_argument("--chunk-iterations", type=positive, default=20)
-    ap.add_argument("--chunks", type=positive, default=5, help="timed chunks per setting")
+    ap.add_argument("--devices", type=positive_int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--envs-per-device", type=positive_int, default=2048)
+    ap.add_argument("--batch-per-device", type=positive_int, default=4096)
+    ap.add_argument("--replay-per-device", type=positive_int, default=262_144)
+    ap.add_argument("--updates-per-iteration", type=positive_int, default=32)
+    ap.add_argument("--chunk-iterations", type=positive_int, default=20)
+    ap.add_argument("--chunks", type=positive_int, default=5, help="timed chunks per setting")
     ap.add_argument("--cache-dir", default="data/trajectories")
     ap.add_argument("--out", default="benchmarks/results/multigpu.json")
     a = ap.parse_args(argv)
@@ -131,7 +126,7 @@ def main(argv=None):
     ref = next(r for r in rows if r["devices"] == counts[0] and r["trainer"] == "sharded")
     for r in rows:
         r["efficiency"] = r["env_steps_per_s"] / (r["devices"] / ref["devices"] * ref["env_steps_per_s"])
-    cfg = {k: v for k, v in vars(a).items()}
+    cfg = dict(vars(a))
     res = {**provenance.provenance(cfg, []), "config": cfg, "env": env_info,
            "note": "weak scaling: envs, batch and replay per device fixed; efficiency vs the smallest sharded count",
            "rows": rows}

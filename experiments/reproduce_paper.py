@@ -52,6 +52,7 @@ PRESETS = {
 }
 PAYLOADS = (0.0, 0.9)
 LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+MJX-pretrained"}
+MEAN_LABEL = " (Beta mean; beyond the paper)"  # suffix of the --mean-inference columns
 
 
 def _run(cmd, log_path, desc):
@@ -172,6 +173,14 @@ def pooled(entries: list[dict]) -> dict:
     if all("inference_latency_ms" in e for e in entries):
         col["inference_latency_ms_mean"] = float(np.mean([e["inference_latency_ms"]["mean"] for e in entries]))
     return col
+
+
+def method_summary(col: dict, base_sum: float, base_ee: float) -> dict:
+    """summary.json's numbers of one method's pooled column against the baseline's Σ / EE error."""
+    return {"sum_error_1e-2rad": col["sum_error_across_seeds"], "ee_error_cm": col["ee_error_across_seeds"],
+            "improvement_x": base_sum / col["sum_error_1e-2rad"], "ee_improvement_x": base_ee / col["ee_error_cm"],
+            "vel_error_sum_rad_s": col.get("vel_error_sum_rad_s"), "aborts_per_100": col["aborts_per_100"],
+            "smoothness": col["smoothness"]}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -475,7 +484,7 @@ def main(argv=None):
             cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in range(cfg["seeds"])])
         if args.mean_inference:
             for m in methods:
-                cols[LABELS[m] + " (Beta mean; beyond the paper)"] = pooled(
+                cols[LABELS[m] + MEAN_LABEL] = pooled(
                     [evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in range(cfg["seeds"])])
         base_sum, base_ee = cols["baseline (ID)"]["sum_error_1e-2rad"], cols["baseline (ID)"]["ee_error_cm"]
         tables.append(f"### Payload {p:g} kg (hidden seed {hs}, {cfg['test_n']} test trajectories, "
@@ -496,25 +505,16 @@ def main(argv=None):
             runs = [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
             sums = [json.load(open(os.path.join(r, "summary.json"))) for r in runs]
             entry = summary_methods.setdefault(m, {"label": LABELS[m]})
-            entry[f"payload_{p:g}"] = {
-                "sum_error_1e-2rad": c["sum_error_across_seeds"], "ee_error_cm": c["ee_error_across_seeds"],
-                "improvement_x": base_sum / c["sum_error_1e-2rad"], "ee_improvement_x": base_ee / c["ee_error_cm"],
-                "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee,
-                "aborts_per_100": c["aborts_per_100"], "smoothness": c["smoothness"]}
+            entry[f"payload_{p:g}"] = {**method_summary(c, base_sum, base_ee),
+                                       "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee}
             entry["trajectories_to_2x"] = [x["trajectories_to_2x"] for x in sums]
             entry["robot_minutes_to_2x"] = [x["robot_minutes_to_2x"] for x in sums]
             entry["wallclock_s"] = [x["wallclock_s"] for x in sums]
             entry["real_time_factor"] = [x["real_time_factor"] for x in sums]
             entry["final_alpha"] = [x["final_alpha"] for x in sums]
             entry["inference_latency_ms_mean"] = c.get("inference_latency_ms_mean")
-            entry[f"payload_{p:g}"]["vel_error_sum_rad_s"] = c.get("vel_error_sum_rad_s")
             if args.mean_inference:
-                cm = cols[LABELS[m] + " (Beta mean; beyond the paper)"]
-                entry[f"payload_{p:g}"]["mean_inference"] = {
-                    "sum_error_1e-2rad": cm["sum_error_across_seeds"], "ee_error_cm": cm["ee_error_across_seeds"],
-                    "improvement_x": base_sum / cm["sum_error_1e-2rad"], "ee_improvement_x": base_ee / cm["ee_error_cm"],
-                    "vel_error_sum_rad_s": cm.get("vel_error_sum_rad_s"), "aborts_per_100": cm["aborts_per_100"],
-                    "smoothness": cm["smoothness"]}
+                entry[f"payload_{p:g}"]["mean_inference"] = method_summary(cols[LABELS[m] + MEAN_LABEL], base_sum, base_ee)
             if len(hidden_seeds) > 1:
                 hs2 = hidden_seeds[1]
                 b2 = evals[f"baseline_h{hs2}_p{p:g}"]["sum_error_1e-2rad"]

@@ -38,7 +38,6 @@ devices (checked, with a clear error).
 
 from __future__ import annotations
 
-import os
 from typing import Optional, Sequence
 
 import jax
@@ -61,9 +60,8 @@ def initialize(coordinator_address: Optional[str] = None, num_processes: Optiona
 
     With no arguments on a cluster that JAX auto-detects (SLURM, Open MPI, TPU pods) the values come
     from the environment. On CPU-only processes the cross-process collectives use gloo."""
-    if jax.config.jax_platforms in (None, "", "cpu") or os.environ.get("JAX_PLATFORMS", "") == "cpu":
-        # harmless on GPU hosts too: it only selects the CPU backend's collectives
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # only selects the CPU backend's cross-process collectives: harmless on GPU hosts
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     kw = {}
     if coordinator_address is not None:
         kw["coordinator_address"] = coordinator_address
@@ -170,22 +168,18 @@ class ShardedPretrainer(Pretrainer):
 
     def empty_replay(self, num_seeds: int):
         """Zero replay created directly in its sharding (never materialised on one device)."""
-        tmpl = jax.eval_shape(lambda: Pretrainer.empty_replay(self, num_seeds))
-        zeros = lambda: jax.tree.map(lambda t: jax.numpy.zeros(t.shape, t.dtype), tmpl)  # noqa: E731
-        return jax.jit(zeros, out_shardings=self.shardings.replay)()
+        return jax.jit(lambda: Pretrainer.empty_replay(self, num_seeds), out_shardings=self.shardings.replay)()
 
     def init(self, seeds: Optional[Sequence[int]] = None) -> PretrainState:
+        """`Pretrainer.init` (its replay already sharded), the rest placed in this trainer's shardings."""
         seeds = self.seeds() if seeds is None else [int(s) for s in seeds]
         if len(seeds) != self.pcfg.num_seeds:
             raise ValueError(f"the sharded trainer was built for num_seeds={self.pcfg.num_seeds}, got {len(seeds)} seeds")
-        parts = [jax.device_get(self._init_jit(jax.random.PRNGKey(s))) for s in seeds]
-        agent, env_state, episode, rng = jax.tree.map(lambda *x: np.stack(x), *parts)
-        sh = self.shardings
-        return PretrainState(
-            agent=place(agent, sh.agent), replay=self.empty_replay(len(seeds)),
-            env_state=place(env_state, sh.env_state), episode=place(episode, sh.episode), rng=place(rng, sh.rng),
-            seeds=place(np.asarray(seeds, np.int32), sh.seeds), iteration=place(np.zeros((), np.int32), sh.iteration))
+        state = super().init(seeds)
+        return self.shard(state.replace(replay=None)).replace(replay=state.replay)
 
     def shard(self, state: PretrainState) -> PretrainState:
-        """A host / single-device state (e.g. restored from a checkpoint) -> this trainer's shardings."""
-        return place(jax.device_get(state), self.shardings)
+        """A host / single-device state (e.g. restored from a checkpoint) -> this trainer's shardings
+        (a state without replay, `replay=None`, stays without)."""
+        shardings = self.shardings if state.replay is not None else self.shardings.replace(replay=None)
+        return place(jax.device_get(state), shardings)
