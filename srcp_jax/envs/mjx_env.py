@@ -25,11 +25,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+from mujoco.mjx._src import smooth
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import controller as ctl
 from srcp_jax import mdp
 from srcp_jax import model as model_lib
+from srcp_jax import rigid_id
 from srcp_jax.envs import common as _common
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (re-exported codes)
 
@@ -122,11 +124,12 @@ class MJXEnv:
             raise ValueError("the MJX env uses the 'rotor' construction (link hinge = encoder)")
         self.mx = mjx.put_model(self.m_cpu)
         self.nom_cpu = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(params))
-        self.nx = mjx.put_model(self.nom_cpu)
+        self.chain = rigid_id.SerialChain.from_model(self.nom_cpu)  # the feed-forward's rigid model
         self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
         self.num_traj = int(self.bank_q.shape[0])
         self.link_qpos = jnp.asarray(self.idx.link_qpos)
         self.link_dof = jnp.asarray(self.idx.link_dof)
+        self.link_jnt = jnp.asarray(self.m_cpu.dof_jntid[self.idx.link_dof])
         self.motor_qpos = jnp.asarray(self.idx.motor_qpos)
         self.motor_dof = jnp.asarray(self.idx.motor_dof)
         self.act = jnp.asarray(self.idx.actuator)
@@ -189,27 +192,34 @@ class MJXEnv:
         return _common.bank_window(self, traj, t)
 
     def _equilibrium(self, m: mjx.Model, q0: jnp.ndarray) -> mjx.Data:
+        """Links at q0 at rest, each motor pre-deflected by the static load its SEA carries: the
+        link-side gravity (RNE at zero velocity: kinematics, com_pos, rne) minus the link joints'
+        own springs (the S1 assist spring). Same load as `mjx.forward`'s qfrc_bias - qfrc_passive
+        (tested), without two full forward passes: a reset inside the autoreset step is compiled
+        into every collection step. Only qpos is set; the derived fields of the returned Data are
+        not (the next `mjx.step` starts with its own forward)."""
         d = mjx.make_data(m)
         qpos = d.qpos.at[self.link_qpos].set(q0).at[self.motor_qpos].set(q0)
-        d = mjx.forward(m, d.replace(qpos=qpos))
-        load = d.qfrc_bias[self.link_dof] - d.qfrc_passive[self.link_dof]
+        g = smooth.rne(m, smooth.com_pos(m, smooth.kinematics(m, d.replace(qpos=qpos))))
+        spring = -m.jnt_stiffness[self.link_jnt] * (q0 - m.qpos_spring[self.link_qpos])
+        load = g.qfrc_bias[self.link_dof] - spring
         k = m.tendon_stiffness[self.sea_tendons]
-        qpos = qpos.at[self.motor_qpos].set(q0 + load / k)
-        return mjx.forward(m, d.replace(qpos=qpos))
+        return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / k))
 
     def feedforward(self, q_i, qd_i, qdd_i):
-        """Nominal-model ID at the interpolated references (K, 7) -> (K, 7), every ff_period."""
+        """Nominal-model ID at the interpolated references (K, 7) -> (K, 7), every ff_period: the
+        serial-chain RNE of `srcp_jax.rigid_id` (equal to `mujoco.mj_inverse` on the nominal rigid
+        model, which the CPU real robot's controller calls; ~10x less to compile than `mjx.inverse`)."""
         cfg = self.ctl_cfg
         sel = jnp.arange(0, q_i.shape[0], cfg.ff_period)
-        d0 = mjx.make_data(self.nx)
 
         def one(q, qd, qdd):
-            return mjx.inverse(self.nx, d0.replace(qpos=q, qvel=qd, qacc=qdd)).qfrc_inverse
+            return rigid_id.inverse(self.chain, q, qd, qdd)
 
         args = (q_i[sel], qd_i[sel], qdd_i[sel])
-        if self.ff_batch == "vmap":  # GPU: one batched call
+        if self.ff_batch == "vmap":
             tau = jax.vmap(one)(*args)
-        else:  # CPU: vmapped MJX is pathologically slow there (platform notes); scan instead
+        else:
             tau = jax.lax.map(lambda a: one(*a), args)
         ff = tau - ctl.s1_spring_estimate(cfg, q_i[sel], xp=jnp)
         return jnp.repeat(ff, cfg.ff_period, axis=0, total_repeat_length=q_i.shape[0])

@@ -162,9 +162,8 @@ class ShardedPretrainer(Pretrainer):
         self.shardings = state_shardings(self.state_template(pcfg.num_seeds), self.mesh)
         self._chunk_jit = jax.jit(self._chunk, donate_argnums=0, in_shardings=(self.shardings,),
                                   out_shardings=(self.shardings, self.replicated))
-        self._eval_jit = jax.jit(self._evaluate, in_shardings=(self.shardings.agent.actor_params,),
+        self._eval_jit = jax.jit(self._evaluate, in_shardings=(self.shardings.agent.actor_params, self.replicated),
                                  out_shardings=self.replicated)
-        self._baseline_jit = jax.jit(self._baseline, out_shardings=self.replicated)
 
     def empty_replay(self, num_seeds: int):
         """Zero replay created directly in its sharding (never materialised on one device)."""

@@ -22,7 +22,9 @@ real branch). `train_chunk(state) -> (state, metrics)` runs `chunk_iterations` i
 `trace_counts` catches recompiles). `evaluate(state)` runs the policy's MODE on the first
 `eval_episodes` trajectories of the eval env's bank, each to its end (`reset(rng, traj=i)`, a
 masked `lax.scan` over the longest of them); the zero-correction baseline (u = 0.5) is run once
-on the same episodes (same reset keys) and reported beside it. The Python driver `train` calls
+on the same episodes (same reset keys), by the same compiled evaluation with the policy switched
+off, and reported beside it. `compile` lowers the chunk and the evaluation one after the other and
+compiles them in two threads at once (XLA compiles without the GIL). The Python driver `train` calls
 chunks, evaluations, `progress_fn(step, metrics)` and an optional `checkpoint_fn`; it never
 imports a logger.
 
@@ -40,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 import warnings
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -260,7 +263,6 @@ class Pretrainer:
         self._init_jit = jax.jit(self._init_one)
         self._chunk_jit = jax.jit(self._chunk, donate_argnums=0)
         self._eval_jit = jax.jit(self._evaluate)
-        self._baseline_jit = jax.jit(self._baseline)
         self.batch_sharding = None  # set by the data-parallel trainer (srcp_jax.training.distributed)
         self._compiled: dict = {}
         self._baseline_cache = None
@@ -446,29 +448,36 @@ class Pretrainer:
             out[f"joint_err_1e2rad/{name}"] = jnp.mean(joint[:, j])
         return out
 
-    def _evaluate(self, actor_params):
+    def _evaluate(self, actor_params, policy_on):
+        """Per seed: the policy's mode if `policy_on` (a traced bool), else the zero correction
+        u = 0.5 exactly (the baseline), on the same episodes: one compiled function for both."""
         self.trace_counts["evaluate"] += 1
         cfg = self.sac_cfg
+        u0 = jnp.full((self.env.action_size,), 0.5, jnp.float32)
 
         def one(params):
-            return self._episodes(lambda obs: sac.act(params, obs, None, deterministic=True, cfg=cfg))
+            return self._episodes(lambda obs: jnp.where(
+                policy_on, sac.act(params, obs, None, deterministic=True, cfg=cfg), u0))
 
         return jax.vmap(one)(actor_params)
 
-    def _baseline(self):
-        self.trace_counts["baseline"] += 1
-        u0 = jnp.full((self.env.action_size,), 0.5, jnp.float32)
-        return self._episodes(lambda obs: u0)
+    def _eval_args(self, actor_params, policy_on: bool):
+        return actor_params, jnp.asarray(policy_on, jnp.bool_)
 
     def baseline(self) -> dict[str, float]:
-        """Zero-correction (u = 0.5) metrics on the eval episodes, computed once."""
+        """Zero-correction (u = 0.5) metrics on the eval episodes, computed once (by the compiled
+        evaluation with the policy off, so it costs no compile of its own)."""
         if self.eval_env is None:
             raise ValueError("no eval env was given")
         if self._baseline_cache is None:
+            self.trace_counts["baseline"] += 1
             t0 = time.perf_counter()
-            m = jax.device_get(self._baseline_jit())
-            self.compile_s["baseline_incl_run"] = time.perf_counter() - t0
-            self._baseline_cache = {k: float(v) for k, v in m.items()}
+            tmpl = self.state_template(self.pcfg.num_seeds).agent.actor_params
+            params = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tmpl)
+            args = self._eval_args(params, False)
+            m = jax.device_get(self._compiled_fn("evaluate", self._eval_jit, *args)(*args))
+            self.compile_s["baseline_run"] = time.perf_counter() - t0
+            self._baseline_cache = {k: float(np.asarray(v)[0]) for k, v in m.items()}
         return dict(self._baseline_cache)
 
     def evaluate(self, state: PretrainState) -> dict[str, np.ndarray]:
@@ -477,8 +486,9 @@ class Pretrainer:
         if self.eval_env is None:
             raise ValueError("no eval env was given")
         base = self.baseline()
-        fn = self._compiled_fn("evaluate", self._eval_jit, state.agent.actor_params)
-        m = {k: np.asarray(v) for k, v in jax.device_get(fn(state.agent.actor_params)).items()}
+        args = self._eval_args(state.agent.actor_params, True)
+        fn = self._compiled_fn("evaluate", self._eval_jit, *args)
+        m = {k: np.asarray(v) for k, v in jax.device_get(fn(*args)).items()}
         s = state.num_seeds
         out = {f"eval/{k}": v for k, v in m.items()}
         for k in ("reward", "e_q", "e_v", "joint_err_sum_1e2rad", "abort_frac"):
@@ -487,23 +497,53 @@ class Pretrainer:
         return out
 
     # ------------------------------------------------------------------------------------ chunks
-    def _compiled_fn(self, name, jitted, *args):
+    @staticmethod
+    def _cache_key(name, args):
         leaves, treedef = jax.tree.flatten(args)
-        key = (name, treedef, tuple((np.shape(x), np.dtype(x.dtype)) for x in leaves))
-        if key not in self._compiled:
+        return (name, treedef, tuple((np.shape(x), np.dtype(x.dtype)) for x in leaves))
+
+    def _compile_all(self, jobs) -> None:
+        """jobs: [(name, jitted, args)]. Lower each (Python tracing, one after the other), then
+        compile the lowered modules in parallel threads; per-name seconds in `compile_s`."""
+        todo = [(self._cache_key(n, a), n, j, a) for n, j, a in jobs]
+        todo = [t for t in todo if t[0] not in self._compiled]
+        if not todo:
+            return
+        lowered = []
+        for key, name, jitted, args in todo:
+            t0 = time.perf_counter()
+            lowered.append((key, name, jitted.lower(*args), time.perf_counter() - t0))
+
+        def compile_one(item):
+            key, name, low, lower_s = item
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-                self._compiled[key] = jitted.lower(*args).compile()
-            self.compile_s[name] = self.compile_s.get(name, 0.0) + time.perf_counter() - t0
+                return key, name, low.compile(), lower_s + time.perf_counter() - t0
+
+        if len(lowered) == 1:
+            done = [compile_one(lowered[0])]
+        else:
+            with ThreadPoolExecutor(len(lowered)) as ex:
+                done = list(ex.map(compile_one, lowered))
+        for key, name, compiled, secs in done:
+            self._compiled[key] = compiled
+            self.compile_s[name] = self.compile_s.get(name, 0.0) + secs
+
+    def _compiled_fn(self, name, jitted, *args):
+        key = self._cache_key(name, args)
+        if key not in self._compiled:
+            self._compile_all([(name, jitted, args)])
         return self._compiled[key]
 
     def compile(self, state: PretrainState) -> float:
-        """Compile `train_chunk` (and `evaluate`) for this state's shapes ahead of time; returns seconds."""
+        """Compile `train_chunk` (and `evaluate`, which also gives the baseline) for this state's
+        shapes ahead of time, concurrently; returns the wall-clock seconds."""
         t0 = time.perf_counter()
-        self._compiled_fn("train_chunk", self._chunk_jit, state)
+        jobs = [("train_chunk", self._chunk_jit, (state,))]
         if self.eval_env is not None:
-            self._compiled_fn("evaluate", self._eval_jit, state.agent.actor_params)
+            jobs.append(("evaluate", self._eval_jit, self._eval_args(state.agent.actor_params, True)))
+        self._compile_all(jobs)
         return time.perf_counter() - t0
 
     def train_chunk(self, state: PretrainState):
