@@ -1,0 +1,117 @@
+"""Where the MJX env's compile time goes: lower (tracing) and XLA-compile seconds of its pieces.
+
+    python benchmarks/env_compile_profile.py --num-envs 2 --out benchmarks/results/env_compile_cpu.json
+
+With --compare, the same pieces also for the env as it was before commit abd9f05 (feed-forward by
+`mjx.inverse` on the nominal model, reset equilibrium by two `mjx.forward`s; defined here, not in
+the library), side by side in the same run. Pieces, each jitted and vmapped over --num-envs: 50 bare `mjx.step`s in a `lax.scan` (the physics
+of one control step), the vendor feed-forward of one control step (50 inverse-dynamics points),
+`reset`, `step`, `step_autoreset` (what the pretraining collection compiles). Compile time hardly
+depends on the batch size, so the 2-core CPU gives the relative picture; absolute GPU compile
+times come from benchmarks/env_throughput.py on the GPU. Prints a table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from experiments.cli_types import positive_int  # noqa: E402
+from srcp_jax import provenance  # noqa: E402
+from srcp_jax import trajectories as trj  # noqa: E402
+from srcp_jax.envs.mjx_env import MJXEnv  # noqa: E402
+
+
+def timed(fn, *args) -> dict:
+    t0 = time.perf_counter()
+    low = jax.jit(fn).lower(*args)
+    t1 = time.perf_counter()
+    low.compile()
+    t2 = time.perf_counter()
+    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "stablehlo_lines": low.as_text().count("\n")}
+
+
+class MJXPipelineEnv(MJXEnv):
+    """The pre-abd9f05 feed-forward and reset (same values to ~1e-13, more to compile)."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.nx = mjx.put_model(self.nom_cpu)
+
+    def feedforward(self, q_i, qd_i, qdd_i):
+        from srcp_jax import controller as ctl
+
+        cfg = self.ctl_cfg
+        sel = jnp.arange(0, q_i.shape[0], cfg.ff_period)
+        d0 = mjx.make_data(self.nx)
+
+        def one(q, qd, qdd):
+            return mjx.inverse(self.nx, d0.replace(qpos=q, qvel=qd, qacc=qdd)).qfrc_inverse
+
+        args = (q_i[sel], qd_i[sel], qdd_i[sel])
+        tau = jax.vmap(one)(*args) if self.ff_batch == "vmap" else jax.lax.map(lambda a: one(*a), args)
+        ff = tau - ctl.s1_spring_estimate(cfg, q_i[sel], xp=jnp)
+        return jnp.repeat(ff, cfg.ff_period, axis=0, total_repeat_length=q_i.shape[0])
+
+    def _equilibrium(self, m, q0):
+        d = mjx.make_data(m)
+        qpos = d.qpos.at[self.link_qpos].set(q0).at[self.motor_qpos].set(q0)
+        d = mjx.forward(m, d.replace(qpos=qpos))
+        load = d.qfrc_bias[self.link_dof] - d.qfrc_passive[self.link_dof]
+        qpos = qpos.at[self.motor_qpos].set(q0 + load / m.tendon_stiffness[self.sea_tendons])
+        return mjx.forward(m, d.replace(qpos=qpos))
+
+
+def profile(env, impl: str, n: int) -> list[dict]:
+    rng = jax.random.split(jax.random.PRNGKey(0), n)
+    s = jax.jit(jax.vmap(env.reset))(rng)
+    u = jnp.full((n, env.action_size), 0.5)
+    m = env.mx
+
+    def physics(d):
+        return jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=env.ctl_cfg.substeps)[0]
+
+    q = jnp.zeros((n, env.ctl_cfg.substeps, 7))
+    rows = []
+    for name, fn, a in (("physics_50_substeps", jax.vmap(physics), (s.data,)),
+                        ("feedforward", jax.vmap(env.feedforward), (q, q, q)),
+                        ("reset", jax.vmap(env.reset), (rng,)),
+                        ("step", jax.vmap(env.step), (s, u)),
+                        ("step_autoreset", jax.vmap(env.step_autoreset), (s, u))):
+        r = {"impl": impl, "piece": name, "num_envs": n, "ff_batch": env.ff_batch, **timed(fn, *a)}
+        rows.append(r)
+        print(f"{impl} {name}: lower {r['lower_s']:.2f} s, compile {r['compile_s']:.2f} s", flush=True)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num-envs", type=positive_int, default=2)
+    ap.add_argument("--ff-batch", choices=("map", "vmap"), default=None, help="default: the env's (map on CPU)")
+    ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--compare", action="store_true", help="also the pre-abd9f05 MJX-pipeline feed-forward/reset")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    bank = trj.standard_set("validation", 10, cache_dir=args.cache_dir)
+    n = args.num_envs
+    rows = profile(MJXEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch), "rne", n)
+    if args.compare:
+        rows += profile(MJXPipelineEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch), "mjx_pipeline", n)
+    if args.out:
+        provenance.write_json(args.out, {"rows": rows, **provenance.provenance(vars(args), {"rng": [0]})})
+    print(f"\n| impl | piece | lower s | compile s | StableHLO lines |  ({provenance.device_string()}, {n} envs)")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['impl']} | {r['piece']} | {r['lower_s']:.2f} | {r['compile_s']:.2f} | {r['stablehlo_lines']} |")
+
+
+if __name__ == "__main__":
+    main()
