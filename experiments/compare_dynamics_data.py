@@ -31,7 +31,11 @@ def compare(a, b) -> dict:
         raise ValueError("no common trajectories")
     if not np.array_equal(np.asarray(a.lengths[:n]), np.asarray(b.lengths[:n])):
         raise ValueError("the datasets' first trajectories differ (different reference sets?)")
-    if not np.allclose(ea["u"][:n], eb["u"][:n]):
+    # u past a trajectory's abort is padding (0.5): compare the actions both datasets applied, i.e.
+    # u[:m - 1] for m = the points both reached (action t corrects point t + 1)
+    reached = np.minimum(np.asarray(ea["n_reached"][:n]), np.asarray(eb["n_reached"][:n]))
+    if not all(np.allclose(ea["u"][i, :max(int(m) - 1, 0)], eb["u"][i, :max(int(m) - 1, 0)])
+               for i, m in enumerate(reached)):
         raise ValueError("the datasets' random corrections differ (different --seed / --correction-scale?)")
     dq, dqd, ddq = [], [], []
     for i in range(n):

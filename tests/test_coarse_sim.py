@@ -215,6 +215,14 @@ def test_ou_actions_are_the_recorders_corrections_and_datasets_compare(refs):
     gap = mod.compare(a, b)
     assert len(gap["q_rms_1e-3rad"]) == 7 and min(gap["q_rms_1e-3rad"]) > 0.0
     assert gap["points"] == int(refs.lengths[:2].sum())
+    # a trajectory aborted in one dataset (u padded with 0.5 after it) is compared up to the abort
+    import copy
+
+    cut = copy.deepcopy(b)
+    cut.extras["n_reached"][1] = 5
+    cut.extras["u"][1, 4:] = 0.5
+    part = mod.compare(a, cut)
+    assert part["points"] == int(refs.lengths[0]) + 5
     other = dd.record(lambda: rr.RealRobot(hidden_seed=0), refs, 2, 1.0, 4)
     with pytest.raises(ValueError, match="random corrections differ"):
         mod.compare(a, other)
