@@ -1,6 +1,6 @@
 """Where the MJX env's compile time goes: lower (tracing) and XLA-compile seconds of its pieces.
 
-    python benchmarks/env_compile_profile.py --num-envs 2 --out benchmarks/results/env_compile_cpu.json
+    python benchmarks/env_compile_profile.py --num-envs 2 --compare --runtime-steps 40 --out benchmarks/results/env_compile_cpu.json
 
 With --compare, the same pieces also for the env as it was before commit abd9f05 (feed-forward by
 `mjx.inverse` on the nominal model, reset equilibrium by two `mjx.forward`s; defined here, not in
@@ -92,25 +92,49 @@ def profile(env, impl: str, n: int) -> list[dict]:
     return rows
 
 
+def runtime(env, impl: str, steps: int, reps: int = 3) -> dict:
+    """Control steps/s of ONE unbatched env (`lax.scan` of `step_autoreset`), after compile."""
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    u = jnp.full((env.action_size,), 0.5)
+    run = jax.jit(lambda s: jax.lax.scan(lambda s, _: (env.step_autoreset(s, u)[1], None), s, None, length=steps)[0])
+    jax.block_until_ready(run(s))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        jax.block_until_ready(run(s))
+    r = {"impl": impl, "piece": "step_autoreset_runtime", "num_envs": 1, "ff_batch": env.ff_batch,
+         "control_steps_per_s": steps * reps / (time.perf_counter() - t0)}
+    print(f"{impl} runtime: {r['control_steps_per_s']:.1f} control steps/s (1 env)", flush=True)
+    return r
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-envs", type=positive_int, default=2)
     ap.add_argument("--ff-batch", choices=("map", "vmap"), default=None, help="default: the env's (map on CPU)")
     ap.add_argument("--cache-dir", default="data/trajectories")
     ap.add_argument("--compare", action="store_true", help="also the pre-abd9f05 MJX-pipeline feed-forward/reset")
+    ap.add_argument("--runtime-steps", type=int, default=0,
+                    help="also time this many control steps of one unbatched env per implementation")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     bank = trj.standard_set("validation", 10, cache_dir=args.cache_dir)
     n = args.num_envs
-    rows = profile(MJXEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch), "rne", n)
+    envs = [("rne", MJXEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch))]
     if args.compare:
-        rows += profile(MJXPipelineEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch), "mjx_pipeline", n)
+        envs.append(("mjx_pipeline", MJXPipelineEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch)))
+    rows = [r for impl, env in envs for r in profile(env, impl, n)]
+    if args.runtime_steps:
+        rows += [runtime(env, impl, args.runtime_steps) for impl, env in envs]
     if args.out:
         provenance.write_json(args.out, {"rows": rows, **provenance.provenance(vars(args), {"rng": [0]})})
     print(f"\n| impl | piece | lower s | compile s | StableHLO lines |  ({provenance.device_string()}, {n} envs)")
     print("|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['impl']} | {r['piece']} | {r['lower_s']:.2f} | {r['compile_s']:.2f} | {r['stablehlo_lines']} |")
+        if "compile_s" in r:
+            print(f"| {r['impl']} | {r['piece']} | {r['lower_s']:.2f} | {r['compile_s']:.2f} | {r['stablehlo_lines']} |")
+    for r in rows:
+        if "control_steps_per_s" in r:
+            print(f"{r['impl']}: {r['control_steps_per_s']:.1f} control steps/s, one unbatched env")
 
 
 if __name__ == "__main__":

@@ -230,3 +230,23 @@ def test_dynamics_recorder_on_the_env_matches_the_robot_recorder(env, bank):
     np.testing.assert_allclose(e["q_obs"][0], ref["q_obs"], atol=OBS_TOL)
     np.testing.assert_allclose(e["qd_obs"][0], ref["qd_obs"], atol=20 * OBS_TOL)
     assert np.abs(ref["q_obs"][-1] - ref["q_obs"][0]).max() > 0.05  # the arm moved
+
+
+def test_reset_equilibrium_is_the_cpu_static_equilibrium(env, bank):
+    """The env's gravity-only reset equilibrium (kinematics + com_pos + rne) puts each motor where
+    the CPU real robot's reset does (mj_forward's link-side gravity minus the S1 spring, then
+    model.static_equilibrium), here on the nominal model at the bank's start."""
+    import mujoco
+
+    from srcp_jax import model as model_lib
+
+    q0 = bank[0][0, 0]
+    m, idx = env.m_cpu, env.idx
+    d = mujoco.MjData(m)
+    d.qpos[:] = model_lib.static_equilibrium(m, idx, q0, np.zeros(7))
+    mujoco.mj_forward(m, d)
+    spring = np.zeros(7)
+    spring[1] = -m.jnt_stiffness[env.s1_jnt] * (q0[1] - m.qpos_spring[idx.link_qpos[1]])
+    want = model_lib.static_equilibrium(m, idx, q0, d.qfrc_bias[idx.link_dof] - spring)
+    got = np.asarray(jax.jit(env._equilibrium)(env._model(env.nominal_phys()), jnp.asarray(q0, jnp.float32)).qpos)
+    np.testing.assert_allclose(got, want, atol=2e-6)
