@@ -64,7 +64,8 @@ def main(argv=None):
     except (OSError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     cfg = {"a": args.a, "b": args.b, "a_meta": a.metadata["dynamics_data"], "b_meta": b.metadata["dynamics_data"]}
-    provenance.write_json(args.out, {**res, "config": cfg, **provenance.provenance(cfg, {})})
+    seeds = {"a_correction_seed": cfg["a_meta"].get("seed"), "b_correction_seed": cfg["b_meta"].get("seed")}
+    provenance.write_json(args.out, {**res, "config": cfg, **provenance.provenance(cfg, seeds)})
     print(f"{res['n_trajectories']} common trajectories, {res['points']} points")
     print("q RMS (1e-3 rad):       " + " ".join(f"{x:6.2f}" for x in res["q_rms_1e-3rad"]))
     print("one-step Δq RMS (1e-3):  " + " ".join(f"{x:6.2f}" for x in res["one_step_dq_rms_1e-3rad"]))
