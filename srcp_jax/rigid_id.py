@@ -42,7 +42,7 @@ class SerialChain:
     mass: np.ndarray  # (n,)
     com: np.ndarray  # (n, 3) centre of mass in the link frame
     inertia: np.ndarray  # (n, 3, 3) about the centre of mass, link frame
-    base_acc: np.ndarray  # (3,) -gravity in the frame of the first link's parent
+    base_acc: np.ndarray  # (3,) -gravity in the world frame (link 0's parent frame, see rot0)
 
     @property
     def n(self) -> int:
@@ -56,12 +56,21 @@ class SerialChain:
         bad = [name for name, v in (("dof_armature", m.dof_armature), ("dof_damping", m.dof_damping),
                                     ("jnt_stiffness", m.jnt_stiffness), ("dof_frictionloss", m.dof_frictionloss),
                                     ("jnt_pos", m.jnt_pos)) if np.any(np.asarray(v) != 0)]
+        dsbl = int(m.opt.disableflags)
+        no_constraint = bool(dsbl & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
         if m.ntendon:
             bad.append("tendons")
         if m.neq:
             bad.append("equality constraints")
-        if m.ngeom and not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT) and np.any(m.geom_contype | m.geom_conaffinity):
+        if not (no_constraint or dsbl & mujoco.mjtDisableBit.mjDSBL_CONTACT) and (
+                m.npair or (m.ngeom and np.any(m.geom_contype | m.geom_conaffinity))):
             bad.append("contacts")
+        if not (no_constraint or dsbl & mujoco.mjtDisableBit.mjDSBL_LIMIT) and np.any(m.jnt_limited):
+            bad.append("enabled joint limits")
+        if np.any(np.asarray(m.body_gravcomp) != 0):
+            bad.append("body_gravcomp")
+        if m.opt.density != 0 or m.opt.viscosity != 0:
+            bad.append("fluid density/viscosity")
         if bad:
             raise ValueError(f"SerialChain: the model has non-zero {', '.join(bad)}; RNE alone is not its inverse dynamics")
         if np.any(m.jnt_type != mujoco.mjtJoint.mjJNT_HINGE) or m.nq != m.njnt or m.nv != m.njnt:
@@ -109,8 +118,9 @@ class SerialChain:
             for mk, ck, Ik in ps:
                 d = ck - com[i]
                 inertia[i] += Ik + mk * (d @ d * np.eye(3) - np.outer(d, d))
-        R_base = rel[int(m.body_parentid[jbody[0]])][0]
-        base_acc = R_base.T @ (-np.asarray(m.opt.gravity, float))
+        # rot0[0] already holds the world-welded bodies' rotation, so link 0's parent frame is the world
+        gravity = np.zeros(3) if dsbl & mujoco.mjtDisableBit.mjDSBL_GRAVITY else np.asarray(m.opt.gravity, float)
+        base_acc = -gravity
         axis = np.asarray(m.jnt_axis, float) / np.linalg.norm(m.jnt_axis, axis=1, keepdims=True)
         return cls(rot0=rot0, pos=pos, axis=axis, mass=mass, com=com, inertia=inertia, base_acc=base_acc)
 

@@ -145,6 +145,7 @@ def test_metrics_namespaced_and_no_recompile(run, trainer):
     assert trainer.trace_counts["train_chunk"] == 1
     assert trainer.trace_counts["evaluate"] == 1
     assert trainer.trace_counts["baseline"] == 1  # the baseline is computed once
+    assert trainer.trace_counts["init"] == 1  # ... without re-tracing init for its parameter shapes
     # derived LR period: 100 episodes x mean episode length (in updates, replay ratio 1)
     assert trainer.sac_cfg.lr_period_updates == round(100 * mean_episode_steps(trainer.env))
     assert trainer.sac_cfg.batch_size == PCFG.batch_size

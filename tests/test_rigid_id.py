@@ -52,11 +52,46 @@ def test_matches_mj_inverse_random_states(nominal):
     np.testing.assert_allclose(f32, ref, atol=1e-3 * np.abs(ref).max())
 
 
+def test_tilted_mount_and_no_gravity_match_mj_inverse():
+    """A mount rotated about a horizontal axis (gravity then acts differently on the chain) and a
+    model with gravity disabled: the base transform and the gravity flag are handled."""
+    rng = np.random.default_rng(1)
+    q, qd, qdd = (rng.uniform(-1, 1, (5, 7)) * s for s in (1.5, 2.0, 4.0))
+    for tweak in ("tilt", "no_gravity"):
+        m = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(model_lib.ArmParams()))
+        if tweak == "tilt":
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "left_arm_mount")
+            quat = np.zeros(4)
+            mujoco.mju_mulQuat(quat, np.array([np.cos(0.3), np.sin(0.3), 0.0, 0.0]), m.body_quat[b].copy())
+            m.body_quat[b] = quat
+        else:
+            m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_GRAVITY
+        ch = rigid_id.SerialChain.from_model(m)
+        ref = np.stack([_mj_inverse(m, *x) for x in zip(q, qd, qdd)])
+        with jax.enable_x64(True):
+            got = np.asarray(jax.vmap(lambda a, b, c: rigid_id.inverse(ch, a, b, c))(q, qd, qdd))
+        np.testing.assert_allclose(got, ref, atol=1e-9, err_msg=tweak)
+
+
 def test_rejects_models_rne_does_not_cover():
     m = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(model_lib.ArmParams()))
     m.dof_armature[2] = 0.1
     with pytest.raises(ValueError, match="dof_armature"):
         rigid_id.SerialChain.from_model(m)
+    for field, value, match in (("body_gravcomp", 1.0, "gravcomp"), ("density", 1.2, "fluid")):
+        m = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(model_lib.ArmParams()))
+        if field == "body_gravcomp":
+            m.body_gravcomp[3] = value
+        else:
+            m.opt.density = value
+        with pytest.raises(ValueError, match=match):
+            rigid_id.SerialChain.from_model(m)
+    m = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(model_lib.ArmParams()))
+    if np.any(m.jnt_limited):
+        m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
+        m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        with pytest.raises(ValueError, match="joint limits"):
+            rigid_id.SerialChain.from_model(m)
     flex = model_lib.load_model_from_xml(model_lib.build_mjcf(model_lib.ArmParams(), construction="rotor"))
     with pytest.raises(ValueError, match="SerialChain"):
         rigid_id.SerialChain.from_model(flex)

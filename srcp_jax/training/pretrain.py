@@ -266,6 +266,7 @@ class Pretrainer:
         self.batch_sharding = None  # set by the data-parallel trainer (srcp_jax.training.distributed)
         self._compiled: dict = {}
         self._baseline_cache = None
+        self._actor_shapes = None  # actor-param shapes of the compiled evaluation (the baseline reuses it)
         self.compile_s: dict[str, float] = {}
 
     # ---------------------------------------------------------------------------------------- init
@@ -461,6 +462,9 @@ class Pretrainer:
 
         return jax.vmap(one)(actor_params)
 
+    def _remember_actor_shapes(self, actor_params):
+        self._actor_shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), actor_params)
+
     def _eval_args(self, actor_params, policy_on: bool):
         return actor_params, jnp.asarray(policy_on, jnp.bool_)
 
@@ -472,7 +476,9 @@ class Pretrainer:
         if self._baseline_cache is None:
             self.trace_counts["baseline"] += 1
             t0 = time.perf_counter()
-            tmpl = self.state_template(self.pcfg.num_seeds).agent.actor_params
+            tmpl = self._actor_shapes  # those `compile` / `evaluate` saw: no recompile, no re-trace
+            if tmpl is None:
+                tmpl = self.state_template(self.pcfg.num_seeds).agent.actor_params
             params = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tmpl)
             args = self._eval_args(params, False)
             m = jax.device_get(self._compiled_fn("evaluate", self._eval_jit, *args)(*args))
@@ -486,6 +492,7 @@ class Pretrainer:
         if self.eval_env is None:
             raise ValueError("no eval env was given")
         base = self.baseline()
+        self._remember_actor_shapes(state.agent.actor_params)
         args = self._eval_args(state.agent.actor_params, True)
         fn = self._compiled_fn("evaluate", self._eval_jit, *args)
         m = {k: np.asarray(v) for k, v in jax.device_get(fn(*args)).items()}
@@ -509,23 +516,24 @@ class Pretrainer:
         todo = [t for t in todo if t[0] not in self._compiled]
         if not todo:
             return
-        lowered = []
-        for key, name, jitted, args in todo:
-            t0 = time.perf_counter()
-            lowered.append((key, name, jitted.lower(*args), time.perf_counter() - t0))
-
         def compile_one(item):
             key, name, low, lower_s = item
             t0 = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-                return key, name, low.compile(), lower_s + time.perf_counter() - t0
+            return key, name, low.compile(), lower_s + time.perf_counter() - t0
 
-        if len(lowered) == 1:
-            done = [compile_one(lowered[0])]
-        else:
-            with ThreadPoolExecutor(len(lowered)) as ex:
-                done = list(ex.map(compile_one, lowered))
+        # the donation warning is raised while lowering; the filter is set here in the main thread
+        # only (catch_warnings is not thread-safe), around the threads too
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+            lowered = []
+            for key, name, jitted, args in todo:
+                t0 = time.perf_counter()
+                lowered.append((key, name, jitted.lower(*args), time.perf_counter() - t0))
+            if len(lowered) == 1:
+                done = [compile_one(lowered[0])]
+            else:
+                with ThreadPoolExecutor(len(lowered)) as ex:
+                    done = list(ex.map(compile_one, lowered))
         for key, name, compiled, secs in done:
             self._compiled[key] = compiled
             self.compile_s[name] = self.compile_s.get(name, 0.0) + secs
@@ -542,6 +550,7 @@ class Pretrainer:
         t0 = time.perf_counter()
         jobs = [("train_chunk", self._chunk_jit, (state,))]
         if self.eval_env is not None:
+            self._remember_actor_shapes(state.agent.actor_params)
             jobs.append(("evaluate", self._eval_jit, self._eval_args(state.agent.actor_params, True)))
         self._compile_all(jobs)
         return time.perf_counter() - t0
