@@ -38,8 +38,7 @@ def compare(a, b) -> dict:
                for i, m in enumerate(reached)):
         raise ValueError("the datasets' random corrections differ (different --seed / --correction-scale?)")
     dq, dqd, ddq = [], [], []
-    for i in range(n):
-        m = int(min(ea["n_reached"][i], eb["n_reached"][i]))
+    for i, m in enumerate(int(x) for x in reached):
         if m < 2:
             continue
         dq.append(ea["q_obs"][i, :m] - eb["q_obs"][i, :m])

@@ -57,25 +57,17 @@ class DynamicsDataError(ValueError):
     """A dynamics data file (or its parts) is unusable; the message names the problem."""
 
 
-class OUCorrector:
-    """The random corrector of one trajectory (module docstring); `corrector(t, reading, q_ref, qd_ref)`
-    as `evaluation.run_reference` expects. Records the raw actions in `self.u`."""
+class ActionReplay:
+    """Sends precomputed raw actions u (L, 14) (`ou_actions`) through the MDP's action path:
+    `corrector(t, reading, q_ref, qd_ref)` as `evaluation.run_reference` expects."""
 
-    def __init__(self, cfg: mdp.MDPConfig, apply_fn, T: int, amplitude: float, tau: float, rng: np.random.Generator,
-                 q_ref0, qd_ref0):
-        self.cfg, self.apply_fn, self.amp = cfg, apply_fn, float(amplitude)
-        self.rho = math.exp(-cfg.dt / tau)
-        self.rng = rng
-        self.z = rng.standard_normal(mdp.ACTION_SIZE)
+    def __init__(self, cfg: mdp.MDPConfig, apply_fn, u: np.ndarray, q_ref0, qd_ref0):
+        self.apply_fn, self.u = apply_fn, u
         self.carry = mdp.carry_init(cfg, jnp.asarray(q_ref0, jnp.float32), jnp.asarray(qd_ref0, jnp.float32))
-        self.u = np.full((T, mdp.ACTION_SIZE), 0.5)
 
     def __call__(self, t, reading, q_ref, qd_ref):
         del reading
-        u = 0.5 + 0.5 * self.amp * np.tanh(self.z)
-        self.z = self.rho * self.z + math.sqrt(1.0 - self.rho ** 2) * self.rng.standard_normal(mdp.ACTION_SIZE)
-        self.u[t] = u
-        self.carry, q_f, qd_f = self.apply_fn(self.carry, jnp.asarray(u, jnp.float32),
+        self.carry, q_f, qd_f = self.apply_fn(self.carry, jnp.asarray(self.u[t], jnp.float32),
                                               jnp.asarray(q_ref[t + 1], jnp.float32),
                                               jnp.asarray(qd_ref[t + 1], jnp.float32))
         return np.asarray(q_f, np.float64), np.asarray(qd_f, np.float64)
@@ -121,14 +113,11 @@ def record_one(robot, trajs: tr.TrajectorySet, i: int, correction_scale: float, 
     if not 0.0 <= correction_scale <= 1.0:
         raise ValueError(f"correction_scale must be in [0, 1], got {correction_scale}")
     T_max, L = trajs.t_max, int(trajs.lengths[i])
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(i), 0xD7A]))
-    amp = rng.uniform(0.0, correction_scale)
-    lo, hi = np.log(tau_range[0]), np.log(tau_range[1])
-    tau = float(np.exp(rng.uniform(lo, hi)))
+    u_plan, amp, tau = ou_actions(L, correction_scale, seed, i, tau_range, mdp_cfg.dt)
     q_ref, qd_ref = trajs.q[i, :L], trajs.qd[i, :L]
     corr = None
     if correction_scale > 0.0:
-        corr = OUCorrector(mdp_cfg, apply_fn or _apply_fn(mdp_cfg), L, amp, tau, rng, q_ref[0], qd_ref[0])
+        corr = ActionReplay(mdp_cfg, apply_fn or _apply_fn(mdp_cfg), u_plan, q_ref[0], qd_ref[0])
     log = ev.run_reference(robot, q_ref, qd_ref, corr)
     n = int(log.n_reached)
     out = {}
@@ -139,10 +128,9 @@ def record_one(robot, trajs: tr.TrajectorySet, i: int, correction_scale: float, 
         out[k] = _pad_last(a, n)
     u = np.full((T_max, mdp.ACTION_SIZE), 0.5)
     if corr is not None:
-        u[:L] = corr.u
+        u[: n - 1] = u_plan[: n - 1]  # the actions sent; rows after the last sent command stay 0.5
     out["u"] = u
-    out.update(n_reached=np.int64(n), aborted=np.bool_(log.aborted), amplitude=np.float64(amp if corr else 0.0),
-               tau=np.float64(tau))
+    out.update(n_reached=np.int64(n), aborted=np.bool_(log.aborted), amplitude=np.float64(amp), tau=np.float64(tau))
     return out
 
 
@@ -249,9 +237,9 @@ def transitions(ds: tr.TrajectorySet, indices=None) -> tuple[np.ndarray, np.ndar
 
 def ou_actions(L: int, correction_scale: float, seed: int, i: int, tau_range=(0.1, 2.0),
                dt: float = mdp.MDPConfig().dt) -> tuple[np.ndarray, float, float]:
-    """(u (L, 14), amplitude, tau): the raw actions `record_one` sends on trajectory i of length L
-    (rows 0 .. L-2 used; row L-1 = 0.5), drawn from the same random stream (seed, i), so the
-    robot recorder and `record_env` apply identical corrections to the same trajectory."""
+    """(u (L, 14), amplitude, tau): the raw actions of trajectory i of length L (rows 0 .. L-2 used;
+    row L-1 = 0.5), a function of (seed, i) only; `record_one` (robot) and `record_env` (vectorised
+    env) both send these, so they apply identical corrections to the same trajectory."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(i), 0xD7A]))
     amp = rng.uniform(0.0, correction_scale)
     lo, hi = np.log(tau_range[0]), np.log(tau_range[1])
