@@ -266,7 +266,6 @@ class Pretrainer:
         self.batch_sharding = None  # set by the data-parallel trainer (srcp_jax.training.distributed)
         self._compiled: dict = {}
         self._baseline_cache = None
-        self._actor_shapes = None  # actor-param shapes of the compiled evaluation (the baseline reuses it)
         self.compile_s: dict[str, float] = {}
 
     # ---------------------------------------------------------------------------------------- init
@@ -462,25 +461,19 @@ class Pretrainer:
 
         return jax.vmap(one)(actor_params)
 
-    def _remember_actor_shapes(self, actor_params):
-        self._actor_shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), actor_params)
-
     def _eval_args(self, actor_params, policy_on: bool):
         return actor_params, jnp.asarray(policy_on, jnp.bool_)
 
-    def baseline(self) -> dict[str, float]:
-        """Zero-correction (u = 0.5) metrics on the eval episodes, computed once (by the compiled
-        evaluation with the policy off, so it costs no compile of its own)."""
+    def baseline(self, state: PretrainState) -> dict[str, float]:
+        """Zero-correction (u = 0.5) metrics on the eval episodes, computed once: the compiled
+        evaluation of `state`'s actor params with the policy off (the params only fix the shapes),
+        so it costs no compile of its own."""
         if self.eval_env is None:
             raise ValueError("no eval env was given")
         if self._baseline_cache is None:
             self.trace_counts["baseline"] += 1
             t0 = time.perf_counter()
-            tmpl = self._actor_shapes  # those `compile` / `evaluate` saw: no recompile, no re-trace
-            if tmpl is None:
-                tmpl = self.state_template(self.pcfg.num_seeds).agent.actor_params
-            params = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tmpl)
-            args = self._eval_args(params, False)
+            args = self._eval_args(state.agent.actor_params, False)
             m = jax.device_get(self._compiled_fn("evaluate", self._eval_jit, *args)(*args))
             self.compile_s["baseline_run"] = time.perf_counter() - t0
             self._baseline_cache = {k: float(np.asarray(v)[0]) for k, v in m.items()}
@@ -491,8 +484,7 @@ class Pretrainer:
         improvement_x = baseline Σ joint error / policy Σ joint error."""
         if self.eval_env is None:
             raise ValueError("no eval env was given")
-        base = self.baseline()
-        self._remember_actor_shapes(state.agent.actor_params)
+        base = self.baseline(state)
         args = self._eval_args(state.agent.actor_params, True)
         fn = self._compiled_fn("evaluate", self._eval_jit, *args)
         m = {k: np.asarray(v) for k, v in jax.device_get(fn(*args)).items()}
@@ -516,6 +508,7 @@ class Pretrainer:
         todo = [t for t in todo if t[0] not in self._compiled]
         if not todo:
             return
+
         def compile_one(item):
             key, name, low, lower_s = item
             t0 = time.perf_counter()
@@ -529,11 +522,8 @@ class Pretrainer:
             for key, name, jitted, args in todo:
                 t0 = time.perf_counter()
                 lowered.append((key, name, jitted.lower(*args), time.perf_counter() - t0))
-            if len(lowered) == 1:
-                done = [compile_one(lowered[0])]
-            else:
-                with ThreadPoolExecutor(len(lowered)) as ex:
-                    done = list(ex.map(compile_one, lowered))
+            with ThreadPoolExecutor(len(lowered)) as ex:
+                done = list(ex.map(compile_one, lowered))
         for key, name, compiled, secs in done:
             self._compiled[key] = compiled
             self.compile_s[name] = self.compile_s.get(name, 0.0) + secs
@@ -550,7 +540,6 @@ class Pretrainer:
         t0 = time.perf_counter()
         jobs = [("train_chunk", self._chunk_jit, (state,))]
         if self.eval_env is not None:
-            self._remember_actor_shapes(state.agent.actor_params)
             jobs.append(("evaluate", self._eval_jit, self._eval_args(state.agent.actor_params, True)))
         self._compile_all(jobs)
         return time.perf_counter() - t0
@@ -616,7 +605,7 @@ def train(trainer: Pretrainer, state: Optional[PretrainState] = None, *,
 
     eval_s = 0.0
     if do_eval:
-        baseline = trainer.baseline()
+        baseline = trainer.baseline(state)
         if trainer.env_steps(state) == 0:
             t0 = time.perf_counter()
             run_eval(state)
