@@ -46,20 +46,9 @@ class MJXPipelineEnv(MJXEnv):
         super().__init__(*a, **k)
         self.nx = mjx.put_model(self.nom_cpu)
 
-    def feedforward(self, q_i, qd_i, qdd_i):
-        from srcp_jax import controller as ctl
-
-        cfg = self.ctl_cfg
-        sel = jnp.arange(0, q_i.shape[0], cfg.ff_period)
+    def nominal_inverse(self, q, qd, qdd):
         d0 = mjx.make_data(self.nx)
-
-        def one(q, qd, qdd):
-            return mjx.inverse(self.nx, d0.replace(qpos=q, qvel=qd, qacc=qdd)).qfrc_inverse
-
-        args = (q_i[sel], qd_i[sel], qdd_i[sel])
-        tau = jax.vmap(one)(*args) if self.ff_batch == "vmap" else jax.lax.map(lambda a: one(*a), args)
-        ff = tau - ctl.s1_spring_estimate(cfg, q_i[sel], xp=jnp)
-        return jnp.repeat(ff, cfg.ff_period, axis=0, total_repeat_length=q_i.shape[0])
+        return mjx.inverse(self.nx, d0.replace(qpos=q, qvel=qd, qacc=qdd)).qfrc_inverse
 
     def _equilibrium(self, m, q0):
         d = mjx.make_data(m)

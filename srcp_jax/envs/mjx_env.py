@@ -206,16 +206,17 @@ class MJXEnv:
         k = m.tendon_stiffness[self.sea_tendons]
         return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / k))
 
+    def nominal_inverse(self, q, qd, qdd):
+        """Inverse dynamics of the nominal rigid model at one point (7,) -> (7,)."""
+        return rigid_id.inverse(self.chain, q, qd, qdd)
+
     def feedforward(self, q_i, qd_i, qdd_i):
         """Nominal-model ID at the interpolated references (K, 7) -> (K, 7), every ff_period: the
         serial-chain RNE of `srcp_jax.rigid_id` (equal to `mujoco.mj_inverse` on the nominal rigid
         model, which the CPU real robot's controller calls; ~10x less to compile than `mjx.inverse`)."""
         cfg = self.ctl_cfg
         sel = jnp.arange(0, q_i.shape[0], cfg.ff_period)
-
-        def one(q, qd, qdd):
-            return rigid_id.inverse(self.chain, q, qd, qdd)
-
+        one = self.nominal_inverse
         args = (q_i[sel], qd_i[sel], qdd_i[sel])
         if self.ff_batch == "vmap":
             tau = jax.vmap(one)(*args)
