@@ -9,6 +9,9 @@ Rows (one per run): device, seeds, num_envs, wallclock_s (including compile, to 
 evaluation where the mean over seeds reached 2x and 3x the baseline on the MJX nominal model;
 null if never), compile_s, improvement_x (final, mean over seeds, and per seed), curve (env steps,
 wall s, per-seed improvement), zero_shot_real_improvement_x (test set, payload 0 / 0.9).
+
+Rows already in --out whose `source` is not one of this call's --run are kept (the run folders of
+earlier sessions need not exist any more); a row with the same source is replaced.
 """
 
 from __future__ import annotations
@@ -65,6 +68,13 @@ def main(argv=None):
     a = ap.parse_args(argv)
     zs = a.zero_shot + [None] * (len(a.run) - len(a.zero_shot))
     rows = [row_of(r, z) for r, z in zip(a.run, zs)]
+    if os.path.exists(a.out):
+        try:
+            old = json.load(open(a.out)).get("rows", [])
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"{a.out}: cannot read the existing results to merge into ({e}); move it away first")
+        new_sources = {r["source"] for r in rows}
+        rows = [r for r in old if r.get("source") not in new_sources] + rows
     provenance.write_json(a.out, {"rows": rows, **provenance.provenance(vars(a), {})})
     print("device | seeds | envs | to 2x s | to 3x s | compile s | final improvement | zero-shot real")
     for r in rows:

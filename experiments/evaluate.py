@@ -111,30 +111,35 @@ def main(argv=None):
     if args.policy:
         corrector_factory = load_corrector(args.policy, args.policy_seed_index, args.inference)
         label = args.controller + "+SRCP" + ("" if args.inference == "mode" else "_mean")
+    # with --policy the baseline (same controller, uncorrected reference) runs too, on the same robot
+    # and trajectories, so the JSON and the tables hold both side by side
+    variants = [(args.controller, None)] + ([(label, corrector_factory)] if args.policy else [])
     entries, cols = [], {}
     for payload in args.payload:
-        t0 = time.time()
-        try:
-            from tqdm import tqdm
+        for name, factory in variants:
+            t0 = time.time()
+            try:
+                from tqdm import tqdm
 
-            bar = tqdm(total=n, desc=f"{args.controller} payload {payload} kg", leave=False)
-            prog = lambda i, n_: bar.update(1)  # noqa: E731
-        except ImportError:
-            bar, prog = None, None
-        summ, per, logs = ev.evaluate_set(
-            lambda: rr.RealRobot(hidden_seed=args.hidden_seed, payload_kg=payload, controller=cfg),
-            trajs, n=n, corrector_factory=corrector_factory,
-            keep_logs=args.plot_index + 1, progress=prog)
-        if bar:
-            bar.close()
-        wall = time.time() - t0
-        summ.update({"payload_kg": payload, "hidden_seed": args.hidden_seed, "controller": label,
-                     "policy_checkpoint": args.policy, "inference": args.inference if args.policy else None,
-                     "trajectory_set": args.trajectories, "wallclock_s": wall})
-        entries.append(summ)
-        cols[f"{label} {payload:g} kg"] = summ
-        fig = os.path.join(args.out, f"fig3_{label.replace('+', '_')}_payload{payload:g}.png")
-        plot_fig3(logs[args.plot_index], fig, label=label)
+                bar = tqdm(total=n, desc=f"{name} payload {payload} kg", leave=False)
+                prog = lambda i, n_: bar.update(1)  # noqa: E731
+            except ImportError:
+                bar, prog = None, None
+            summ, per, logs = ev.evaluate_set(
+                lambda: rr.RealRobot(hidden_seed=args.hidden_seed, payload_kg=payload, controller=cfg),
+                trajs, n=n, corrector_factory=factory,
+                keep_logs=args.plot_index + 1, progress=prog)
+            if bar:
+                bar.close()
+            wall = time.time() - t0
+            summ.update({"payload_kg": payload, "hidden_seed": args.hidden_seed, "controller": name,
+                         "policy_checkpoint": args.policy if factory else None,
+                         "inference": args.inference if factory else None,
+                         "trajectory_set": args.trajectories, "wallclock_s": wall})
+            entries.append(summ)
+            cols[f"{name} {payload:g} kg"] = summ
+            fig = os.path.join(args.out, f"fig3_{name.replace('+', '_')}_payload{payload:g}.png")
+            plot_fig3(logs[args.plot_index], fig, label=name)
     config = {"controller": cfg.to_dict(), "trajectory_set": args.trajectories, "n": n,
               "trajectory_metadata": {k: v for k, v in trajs.metadata.items() if k in ("seed", "version", "n")}}
     out = {"entries": entries, **provenance.provenance(config, {"hidden_seed": args.hidden_seed,

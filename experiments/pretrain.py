@@ -367,6 +367,10 @@ def main(argv=None):
           f"transition replayed {pcfg.replay_ratio_samples:.1f}x), lr period {trainer.sac_cfg.lr_period_updates} "
           f"updates, chunk {pcfg.env_steps_per_chunk} steps/seed"
           + (f"; data parallel over {trainer.num_devices} devices, {jax.process_count()} process(es)" if sharded else ""))
+    if kind == "mjx" and pcfg.num_seeds > 1 and jax.default_backend() == "cpu":
+        print("WARNING: on XLA:CPU (jaxlib 0.10.2, 2 cores) vmapped multi-seed MJX pretraining has deadlocked "
+              "(0% CPU, first chunk never returns) at 128 envs in every try; 1 seed per process runs. "
+              "See benchmarks/NOTES.md ('XLA:CPU deadlock').", file=sys.stderr)
 
     seeds = trainer.seeds()
     start_steps = 0 if state is None else trainer.env_steps(state)

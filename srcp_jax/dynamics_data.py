@@ -135,7 +135,7 @@ def record_one(robot, trajs: tr.TrajectorySet, i: int, correction_scale: float, 
 
 
 def _write_part(path: Path, arrays: dict, settings_json: str):
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")  # unique per writing process
     np.savez(tmp, settings_json=np.array(settings_json), **arrays)
     os.replace(tmp, path)
 

@@ -69,6 +69,7 @@ import inspect
 import json
 import math
 import os
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -564,10 +565,16 @@ class TrajectorySet:
             if "/" in key or not key:
                 raise ValueError(f"extras key {key!r} must be a non-empty name without '/'")
             arrays[f"extra__{key}"] = np.asarray(v)
-        tmp = path.with_name(path.name + ".tmp.npz")
+        # a temporary name unique to this writer: two processes filling the same cache entry at once
+        # (e.g. two experiments started together) each replace the file atomically, neither fails
+        tag = f"{os.getpid()}.{threading.get_ident()}"
+        tmp = path.with_name(f".{path.name}.{tag}.tmp.npz")
         np.savez_compressed(tmp, metadata_json=np.array(meta_json), **arrays)
         os.replace(tmp, path)
-        path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        json_path = path.with_suffix(".json")
+        tmp_json = json_path.with_name(f".{json_path.name}.{tag}.tmp")
+        tmp_json.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp_json, json_path)
         return path
 
     @classmethod

@@ -127,6 +127,13 @@ def test_without_replay(tmp_path, trainer, trained):
     assert leaves_equal(r.state.agent, trained.agent) and leaves_equal(r.state.env_state, trained.env_state)
     assert int(r.state.replay.size.sum()) == 0 and r.state.replay.capacity == PCFG.replay_capacity
     assert r.replay_for_seed(0) is None
+    # empty buffers: the next chunk collects learning_starts = 40 transitions (5 iterations of 8 envs)
+    # before updating, so 10 - 4 = 6 iterations x 2 updates; resumed WITH replay all 10 iterations update
+    _, m = trainer.train_chunk(r.state)
+    assert np.asarray(m["train/num_updates"]).tolist() == [12.0, 12.0]
+    ck.save(tmp_path / "withreplay", trained, ck.configs_of(trainer), include_replay=True)
+    _, m = trainer.train_chunk(ck.restore(tmp_path / "withreplay", trainer=trainer).state)
+    assert np.asarray(m["train/num_updates"]).tolist() == [20.0, 20.0]
 
 
 def test_atomic_keep_and_steps(tmp_path, trainer, trained, monkeypatch):
@@ -325,3 +332,28 @@ def test_export_agents_to_small_online_checkpoints(saved, trained, tmp_path):
         assert size < 3_000_000  # small enough for a size-limited channel
     corr = policy.ReferenceCorrector.load(tmp_path / "agents" / "seed1" / "ckpt")
     assert corr.mdp_cfg == st.mdp_cfg
+
+
+def test_evaluate_cli_with_policy_runs_baseline_and_srcp(saved, tmp_path):
+    """experiments/evaluate.py --policy: the baseline and the corrected controller on the same robot
+    and trajectory, both in the JSON (the zero-shot Table I/II needs the pair)."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
+    import evaluate
+    import export_agents
+
+    from srcp_jax import trajectories as trj
+
+    d, _ = saved
+    export_agents.main(["--checkpoint", str(d), "--out", str(tmp_path / "agents")])
+    path = trj.generate_trajectories(trj.TrajectoryConfig(), 1, seed=7).save(tmp_path / "one.npz")
+    out = evaluate.main(["--policy", str(tmp_path / "agents" / "seed1" / "ckpt"), "--trajectories", str(path),
+                         "--payload", "0", "--out", str(tmp_path / "eval")])
+    names = [e["controller"] for e in out["entries"]]
+    assert names == ["id", "id+SRCP"]
+    assert out["entries"][0]["policy_checkpoint"] is None and out["entries"][1]["policy_checkpoint"]
+    for e in out["entries"]:
+        assert np.isfinite(e["sum_error_1e-2rad"]) and e["sum_error_1e-2rad"] > 0
+    # a random (untrained) correction does not track like the baseline: the two runs really differ
+    assert out["entries"][0]["sum_error_1e-2rad"] != out["entries"][1]["sum_error_1e-2rad"]

@@ -16,8 +16,9 @@ log_alpha, update rng, update counter), the seed-batched device replay buffer, t
 shared iteration counter. One *iteration* = `env_steps_per_iteration` steps of every env (policy
 samples, `step_autoreset`, inside `lax.scan`), inserted into the replay buffer, then
 `updates_per_iteration` SAC updates (`update_from_replay`, a `lax.scan`), gated by a `lax.cond` on
-`learning_starts` (the iteration counter is shared by all seeds, so under `vmap` the cond stays a
-real branch). `train_chunk(state) -> (state, metrics)` runs `chunk_iterations` iterations in one
+`learning_starts` transitions in the buffer (the iteration counter and the buffer fill are shared
+by all seeds, so under `vmap` the cond stays a real branch; a state restored without its replay
+collects `learning_starts` again before updating). `train_chunk(state) -> (state, metrics)` runs `chunk_iterations` iterations in one
 `lax.scan`, `jax.vmap`ped over the seed axis, in ONE jit (state donated, compiled once;
 `trace_counts` catches recompiles). `evaluate(state)` runs the policy's MODE on the first
 `eval_episodes` trajectories of the eval env's bank, each to its end (`reset(rng, traj=i)`, a
@@ -368,14 +369,22 @@ class Pretrainer:
         agent, m = jax.lax.cond(learning, do, skip, agent)
         return agent, m, learning.astype(jnp.float32) * n
 
-    def _seed_chunk(self, per_seed, iteration0):
+    def _seed_chunk(self, per_seed, iteration0, size0):
         agent, replay, env_state, episode, rng = per_seed
+        pcfg = self.pcfg
+        spi = pcfg.num_envs * pcfg.env_steps_per_iteration
+        warm = min(pcfg.learning_starts, pcfg.replay_capacity)
 
         def iteration(carry, i):
             agent, replay, env_state, episode, rng = carry
             env_state, episode, rng, trans, stats = self._collect(agent, env_state, episode, rng)
             replay = replay_insert(replay, trans)
-            learning = (iteration0 + i) >= self.first_update_iteration
+            # learning_starts counts transitions IN THE BUFFER (shared by all seeds: each inserts
+            # spi per iteration from the same size0), so a fresh run and a run resumed with its
+            # replay behave as before, and one resumed without replay (empty buffers) collects
+            # learning_starts again before updating instead of fitting a handful of transitions
+            filled = jnp.minimum(size0 + (i + 1) * spi, pcfg.replay_capacity)
+            learning = ((iteration0 + i) >= self.first_update_iteration) & (filled >= warm)
             agent, upd, n_upd = self._update(agent, replay, learning)
             return (agent, replay, env_state, episode, rng), (stats, upd, n_upd)
 
@@ -403,8 +412,9 @@ class Pretrainer:
     def _chunk(self, state: PretrainState):
         self.trace_counts["train_chunk"] += 1
         per_seed = (state.agent, state.replay, state.env_state, state.episode, state.rng)
-        (agent, replay, env_state, episode, rng), metrics = jax.vmap(self._seed_chunk, in_axes=(0, None))(
-            per_seed, state.iteration)
+        size0 = state.replay.size.reshape(-1)[0]  # equal for all seeds (same inserts per iteration)
+        (agent, replay, env_state, episode, rng), metrics = jax.vmap(self._seed_chunk, in_axes=(0, None, None))(
+            per_seed, state.iteration, size0)
         new = state.replace(agent=agent, replay=replay, env_state=env_state, episode=episode, rng=rng,
                             iteration=state.iteration + self.pcfg.chunk_iterations)
         return new, metrics
