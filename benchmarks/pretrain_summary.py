@@ -64,10 +64,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", action="append", required=True, help="pretraining output dir (summary.json, evals.jsonl)")
     ap.add_argument("--zero-shot", action="append", default=[], help="evaluate.py --policy JSON, one per --run or none")
+    ap.add_argument("--note", action="append", default=[], help="free text stored in the row, one per --run or none")
     ap.add_argument("--out", default="benchmarks/results/pretrain.json")
     a = ap.parse_args(argv)
     zs = a.zero_shot + [None] * (len(a.run) - len(a.zero_shot))
     rows = [row_of(r, z) for r, z in zip(a.run, zs)]
+    for row, note in zip(rows, a.note):
+        row["note"] = note
     if os.path.exists(a.out):
         try:
             old = json.load(open(a.out)).get("rows", [])
