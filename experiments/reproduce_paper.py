@@ -334,8 +334,22 @@ def main(argv=None):
     if bad:
         ap.error(f"--methods: unknown {bad}; choose from {list(LABELS)}")
     if "mjx" in methods and not args.mjx_checkpoint:
-        print("method 'mjx' skipped: no --mjx-checkpoint (pretrain on a GPU: experiments/gpu_pretrain.sh)")
+        print("method 'mjx' skipped: no --mjx-checkpoint (pretrain: experiments/gpu_pretrain.sh or pretrain.py --env mjx)")
         methods.remove("mjx")
+    mjx_seed_index = {}
+    if "mjx" in methods:
+        from srcp_jax.training import checkpoint as ck  # noqa: PLC0415
+
+        try:
+            n_pre = int(ck.read_configs(args.mjx_checkpoint)[5]["num_seeds"])
+        except Exception as e:  # noqa: BLE001
+            ap.error(f"--mjx-checkpoint {args.mjx_checkpoint}: cannot read it as a pretraining checkpoint: {e}")
+        # online seed s starts from pretrained seed s; a checkpoint with fewer seeds (e.g. a 1-seed CPU
+        # pretraining) gives every online seed its last seed, and the online seeds differ only there
+        mjx_seed_index = {s: min(s, n_pre - 1) for s in range(int(cfg["seeds"]))}
+        if n_pre < int(cfg["seeds"]):
+            print(f"--mjx-checkpoint has {n_pre} seed(s): online seeds {list(mjx_seed_index)} start from pretrained "
+                  f"seed indices {list(mjx_seed_index.values())}")
     for k in ("seeds", "episodes", "test_n", "record_n", "fit_epochs", "ii_episodes", "jobs", "eval_trajectories"):
         if int(cfg[k]) <= 0:
             ap.error(f"--{k.replace('_', '-')} must be positive, got {cfg[k]}")
@@ -407,7 +421,7 @@ def main(argv=None):
                 cmd += ["--init", "checkpoint", "--init-checkpoint", ii_ckpts[s]]
             elif m == "mjx":
                 cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
-                        "--init-seed-index", str(s)]
+                        "--init-seed-index", str(mjx_seed_index[s])]
             done = os.path.exists(os.path.join(rd, "summary.json")) and \
                 json.load(open(os.path.join(rd, "summary.json")))["episodes"] >= cfg["episodes"]
             if not done:
