@@ -341,7 +341,8 @@ def main(argv=None):
         from srcp_jax.training import checkpoint as ck  # noqa: PLC0415
 
         try:
-            n_pre = int(ck.read_configs(args.mjx_checkpoint)[5]["num_seeds"])
+            *_, meta = ck.read_configs(args.mjx_checkpoint)
+            n_pre = int(meta["num_seeds"])
         except Exception as e:  # noqa: BLE001
             ap.error(f"--mjx-checkpoint {args.mjx_checkpoint}: cannot read it as a pretraining checkpoint: {e}")
         # online seed s starts from pretrained seed s; a checkpoint with fewer seeds (e.g. a 1-seed CPU

@@ -46,6 +46,7 @@ import numpy as np
 
 from srcp_jax import evaluation as ev
 from srcp_jax import mdp
+from srcp_jax import provenance
 from srcp_jax import trajectories as tr
 
 VERSION = "srcp-dyn-data-1"
@@ -135,7 +136,7 @@ def record_one(robot, trajs: tr.TrajectorySet, i: int, correction_scale: float, 
 
 
 def _write_part(path: Path, arrays: dict, settings_json: str):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")  # unique per writing process
+    tmp = provenance.temp_path(path)
     np.savez(tmp, settings_json=np.array(settings_json), **arrays)
     os.replace(tmp, path)
 

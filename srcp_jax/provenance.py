@@ -7,7 +7,9 @@ import json
 import os
 import platform
 import subprocess
+import threading
 from importlib import metadata
+from pathlib import Path
 
 
 def git_commit(root: str | None = None) -> str:
@@ -71,9 +73,18 @@ def provenance(config: dict, seeds) -> dict:
     }
 
 
+def temp_path(path) -> Path:
+    """A hidden temporary name next to `path`, unique to this process and thread, ending in the
+    same suffix (np.savez appends .npz otherwise): write there, then `os.replace` it onto `path`. An
+    interrupted write never clobbers the old file, and two writers of the same file (two
+    experiments filling one cache entry) never collide on the temporary."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.{os.getpid()}.{threading.get_ident()}.tmp{p.suffix}")
+
+
 def write_json(path: str, payload: dict) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
+    tmp = temp_path(path)
     with open(tmp, "w") as fh:
         json.dump(payload, fh, indent=2, default=_default)
     os.replace(tmp, path)  # atomic: an interrupted write never clobbers an earlier result

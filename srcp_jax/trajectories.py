@@ -69,7 +69,6 @@ import inspect
 import json
 import math
 import os
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -81,6 +80,7 @@ import numpy as np
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import kinematics as kin
+from srcp_jax import provenance
 from srcp_jax.configs import check_fields
 
 FORMAT_VERSION = "srcp_jax.trajectories/1"  # layout of the saved file
@@ -565,16 +565,13 @@ class TrajectorySet:
             if "/" in key or not key:
                 raise ValueError(f"extras key {key!r} must be a non-empty name without '/'")
             arrays[f"extra__{key}"] = np.asarray(v)
-        # a temporary name unique to this writer: two processes filling the same cache entry at once
-        # (e.g. two experiments started together) each replace the file atomically, neither fails
-        tag = f"{os.getpid()}.{threading.get_ident()}"
-        tmp = path.with_name(f".{path.name}.{tag}.tmp.npz")
+        tmp = provenance.temp_path(path)
         np.savez_compressed(tmp, metadata_json=np.array(meta_json), **arrays)
         os.replace(tmp, path)
         json_path = path.with_suffix(".json")
-        tmp_json = json_path.with_name(f".{json_path.name}.{tag}.tmp")
-        tmp_json.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp_json, json_path)
+        tmp = provenance.temp_path(json_path)
+        tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, json_path)
         return path
 
     @classmethod
