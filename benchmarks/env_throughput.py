@@ -3,7 +3,7 @@ throughput under MJX and `mujoco.batch`, side by side in one run.
 
     python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --out benchmarks/results/env_throughput.json
 
-Rows: workload (full_env | physics_only), backend, physics_step (lean | mjx), construction, device, num_envs,
+Rows: workload (full_env | physics_only), backend, physics_step (lean | mjx | tree), construction, device, num_envs,
 physics_steps_per_s, control_steps_per_s, compile_s, peak_gpu_bytes. Prints a table last.
 """
 
@@ -137,7 +137,8 @@ def main(argv=None):
     ap.add_argument("--warp", action="store_true", help="also physics-only under impl='warp' (needs warp-lang)")
     ap.add_argument("--ff-period", type=int, default=1)
     ap.add_argument("--physics-steps", nargs="+", default=["lean", "mjx"], choices=lean_step.PHYSICS_STEPS,
-                    help="'mjx': mjx.step; 'lean': mjx.step without the stages this model leaves empty")
+                    help="'mjx': mjx.step; 'lean': mjx.step without the stages this model leaves empty; "
+                         "'tree': the same equations unrolled body by body (envs/tree_step.py)")
     ap.add_argument("--out", default="benchmarks/results/env_throughput.json")
     args = ap.parse_args(argv)
     dev = provenance.device_string()

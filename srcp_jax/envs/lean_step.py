@@ -33,7 +33,7 @@ from mujoco.mjx._src import forward as _fwd
 from mujoco.mjx._src import passive as _passive
 from mujoco.mjx._src import smooth as _smooth
 
-PHYSICS_STEPS = ("lean", "mjx")
+PHYSICS_STEPS = ("lean", "mjx", "tree")
 
 
 def check_lean_model(m: mujoco.MjModel) -> None:
@@ -125,9 +125,13 @@ def lean_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
 
 
 def physics_step_fn(name: str, m: mujoco.MjModel):
-    """'lean' (checked against `m`) or 'mjx' -> step(m_mjx, d) -> d."""
+    """'lean' (checked against `m`), 'tree' (`envs/tree_step.py`, checked and built from `m`) or
+    'mjx' -> step(m_mjx, d) -> d."""
     if name == "mjx":
         return mjx.step
+    if name == "tree":
+        from srcp_jax.envs import tree_step  # imports this module
+        return tree_step.make_tree_step(m)
     if name == "lean":
         check_lean_model(m)
         return lean_step

@@ -1,0 +1,92 @@
+"""tree_step: the lean step's equations unrolled body by body (srcp_jax/envs/tree_step.py)."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from srcp_jax import model as model_lib
+from srcp_jax.envs import lean_step
+from srcp_jax.envs import tree_step as ts
+
+PENDULUM = """<mujoco><option timestep="0.01" integrator="Euler"><flag contact="disable" limit="disable"
+ frictionloss="disable"/></option><worldbody><body><joint type="hinge" axis="0 1 0"/>
+ <inertial pos="0.5 0 0" mass="2" diaginertia="0.01 0.01 0.01"/></body></worldbody>
+ <actuator><motor joint="unnamed_joint_0" gear="1" ctrlrange="-3 3" ctrllimited="true"/></actuator></mujoco>"""
+
+
+def _pendulum():
+    xml = PENDULUM.replace('joint="unnamed_joint_0"', 'joint="j"').replace('<joint type', '<joint name="j" type')
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def test_pendulum_step_by_hand():
+    # a 2 kg point-like mass 0.5 m along +x from a hinge about +y, at rest: gravity's torque about +y
+    # is l m g = 9.81 N m, M = m l^2 + I_yy = 0.51 kg m^2; ctrl 5 is clamped to the range's 3 N m
+    m = _pendulum()
+    step = ts.make_tree_step(m)
+    mx = mjx.put_model(m)
+    d = mjx.make_data(mx).replace(ctrl=jnp.array([5.0]))
+    d1 = jax.jit(step)(mx, d)
+    qacc = (9.81 + 3.0) / 0.51
+    np.testing.assert_allclose(float(d1.qacc[0]), qacc, rtol=1e-5)
+    np.testing.assert_allclose(float(d1.qvel[0]), 0.01 * qacc, rtol=1e-5)
+    np.testing.assert_allclose(float(d1.qpos[0]), 0.01 * 0.01 * qacc, rtol=1e-5)  # semi-implicit Euler
+    np.testing.assert_allclose(float(d1.time), 0.01, rtol=1e-6)
+    # hanging straight down (q = pi/2 rotates +x to -z about +y): no gravity torque
+    d2 = jax.jit(step)(mx, mjx.make_data(mx).replace(qpos=jnp.array([np.pi / 2])))
+    assert abs(float(d2.qacc[0])) < 1e-4
+
+
+@pytest.fixture(scope="module")
+def arm():
+    m = model_lib.load_model_from_xml(model_lib.build_mjcf(model_lib.ArmParams(), construction="rotor"))
+    return m, mjx.put_model(m)
+
+
+def test_tree_step_equals_mjx_step_over_50_steps_with_randomised_fields(arm):
+    # the eight per-episode fields the MJX env randomises are read from the mjx.Model argument
+    m, mx = arm
+    r = np.random.default_rng(1)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    mx = mx.replace(body_mass=mx.body_mass * f32(r.uniform(0.9, 1.1, m.nbody)),
+                    body_inertia=mx.body_inertia * f32(r.uniform(0.9, 1.1, (m.nbody, 1))),
+                    tendon_stiffness=mx.tendon_stiffness * f32(r.uniform(0.8, 1.2, m.ntendon)),
+                    tendon_damping=mx.tendon_damping * f32(r.uniform(0.5, 2.0, m.ntendon)),
+                    dof_armature=mx.dof_armature * f32(r.uniform(0.7, 1.4, m.nv)),
+                    dof_damping=mx.dof_damping * f32(r.uniform(0.5, 2.0, m.nv)),
+                    jnt_stiffness=mx.jnt_stiffness * 1.1, qpos_spring=mx.qpos_spring + 0.05)
+    d = mjx.make_data(mx).replace(
+        qpos=f32(r.uniform(-1, 1, m.nq)), qvel=f32(r.uniform(-2, 2, m.nv)),
+        ctrl=f32(r.uniform(-60, 60, m.nu)), qfrc_applied=f32(r.uniform(-1, 1, m.nv)))
+    tree = ts.make_tree_step(m)
+
+    def run(step, d):
+        return jax.lax.scan(lambda d, _: (step(mx, d), None), d, None, length=50)[0]
+
+    a = jax.jit(lambda d: run(lean_step.lean_step, d))(d)  # = mjx.step (tests/test_lean_step.py)
+    b = jax.jit(lambda d: run(tree, d))(d)
+    assert float(jnp.abs(a.qpos - d.qpos).max()) > 1e-2  # the arm moved
+    np.testing.assert_allclose(np.asarray(b.qpos), np.asarray(a.qpos), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(b.qvel), np.asarray(a.qvel), atol=2e-3)
+    c = jax.jit(mjx.step)(mx, d)
+    e = jax.jit(tree)(mx, d)
+    np.testing.assert_allclose(np.asarray(e.qvel), np.asarray(c.qvel), rtol=2e-4, atol=1e-4)  # float32
+
+
+def test_check_tree_model_names_what_it_cannot_do(arm):
+    m, _ = arm
+    ts.check_tree_model(m)
+    two = mujoco.MjModel.from_xml_string(
+        '<mujoco><option integrator="Euler"><flag contact="disable" limit="disable" frictionloss="disable"/></option>'
+        '<worldbody><body><joint axis="1 0 0"/><joint axis="0 1 0"/><geom size=".1"/></body></worldbody></mujoco>')
+    with pytest.raises(ValueError, match="more than one joint"):
+        ts.check_tree_model(two)
+    biased = mujoco.MjModel.from_xml_string(PENDULUM.replace('<motor joint="unnamed_joint_0" gear="1"',
+                                                             '<position joint="j" kp="10"').replace(
+        '<joint type', '<joint name="j" type'))
+    with pytest.raises(ValueError, match="bias"):
+        ts.check_tree_model(biased)
+    assert callable(lean_step.physics_step_fn("tree", m))
