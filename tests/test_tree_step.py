@@ -1,5 +1,7 @@
 """tree_step: the lean step's equations unrolled body by body (srcp_jax/envs/tree_step.py)."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -46,34 +48,37 @@ def arm():
     return m, mjx.put_model(m)
 
 
-def test_tree_step_equals_mjx_step_over_50_steps_with_randomised_fields(arm):
-    # the eight per-episode fields the MJX env randomises are read from the mjx.Model argument
-    m, mx = arm
+def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm):
+    # the eight per-episode fields the MJX env randomises are read from the mjx.Model argument;
+    # reference: MuJoCo C (float64) with the same fields set on a copy of the MjModel
+    m, _ = arm
     r = np.random.default_rng(1)
+    mc = copy.deepcopy(m)
+    mc.body_mass[:] *= r.uniform(0.9, 1.1, m.nbody)
+    mc.body_inertia[:] *= r.uniform(0.9, 1.1, (m.nbody, 1))
+    mc.tendon_stiffness[:] *= r.uniform(0.8, 1.2, m.ntendon)
+    mc.tendon_damping[:] *= r.uniform(0.5, 2.0, m.ntendon)
+    mc.dof_armature[:] *= r.uniform(0.7, 1.4, m.nv)
+    mc.dof_damping[:] *= r.uniform(0.5, 2.0, m.nv)
+    mc.jnt_stiffness[:] *= 1.1
+    mc.qpos_spring[:] += 0.05
+    mujoco.mj_setConst(mc, mujoco.MjData(mc))  # MuJoCo C caches armature in dof_M0 at compile time
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    mx = mx.replace(body_mass=mx.body_mass * f32(r.uniform(0.9, 1.1, m.nbody)),
-                    body_inertia=mx.body_inertia * f32(r.uniform(0.9, 1.1, (m.nbody, 1))),
-                    tendon_stiffness=mx.tendon_stiffness * f32(r.uniform(0.8, 1.2, m.ntendon)),
-                    tendon_damping=mx.tendon_damping * f32(r.uniform(0.5, 2.0, m.ntendon)),
-                    dof_armature=mx.dof_armature * f32(r.uniform(0.7, 1.4, m.nv)),
-                    dof_damping=mx.dof_damping * f32(r.uniform(0.5, 2.0, m.nv)),
-                    jnt_stiffness=mx.jnt_stiffness * 1.1, qpos_spring=mx.qpos_spring + 0.05)
-    d = mjx.make_data(mx).replace(
-        qpos=f32(r.uniform(-1, 1, m.nq)), qvel=f32(r.uniform(-2, 2, m.nv)),
-        ctrl=f32(r.uniform(-60, 60, m.nu)), qfrc_applied=f32(r.uniform(-1, 1, m.nv)))
+    mx = mjx.put_model(m).replace(**{k: f32(getattr(mc, k)) for k in (
+        "body_mass", "body_inertia", "tendon_stiffness", "tendon_damping", "dof_armature", "dof_damping",
+        "jnt_stiffness", "qpos_spring")})
+    qpos, qvel = r.uniform(-1, 1, m.nq), r.uniform(-2, 2, m.nv)
+    ctrl, frc = r.uniform(-60, 60, m.nu), r.uniform(-1, 1, m.nv)  # beyond the +-50 / +-15 ctrl range
+    d = mjx.make_data(mx).replace(qpos=f32(qpos), qvel=f32(qvel), ctrl=f32(ctrl), qfrc_applied=f32(frc))
     tree = ts.make_tree_step(m)
-
-    def run(step, d):
-        return jax.lax.scan(lambda d, _: (step(mx, d), None), d, None, length=50)[0]
-
-    a = jax.jit(lambda d: run(lean_step.lean_step, d))(d)  # = mjx.step (tests/test_lean_step.py)
-    b = jax.jit(lambda d: run(tree, d))(d)
-    assert float(jnp.abs(a.qpos - d.qpos).max()) > 1e-2  # the arm moved
-    np.testing.assert_allclose(np.asarray(b.qpos), np.asarray(a.qpos), atol=2e-5)
-    np.testing.assert_allclose(np.asarray(b.qvel), np.asarray(a.qvel), atol=2e-3)
-    c = jax.jit(mjx.step)(mx, d)
-    e = jax.jit(tree)(mx, d)
-    np.testing.assert_allclose(np.asarray(e.qvel), np.asarray(c.qvel), rtol=2e-4, atol=1e-4)  # float32
+    b = jax.jit(lambda d: jax.lax.scan(lambda d, _: (tree(mx, d), None), d, None, length=50)[0])(d)
+    dc = mujoco.MjData(mc)
+    dc.qpos[:], dc.qvel[:], dc.ctrl[:], dc.qfrc_applied[:] = qpos, qvel, ctrl, frc
+    mujoco.mj_step(mc, dc, 50)
+    assert np.abs(dc.qpos - qpos).max() > 1e-2  # the arm moved
+    np.testing.assert_allclose(np.asarray(b.qpos), dc.qpos, atol=2e-5)  # float32 vs float64
+    np.testing.assert_allclose(np.asarray(b.qvel), dc.qvel, atol=2e-3)
+    np.testing.assert_allclose(float(b.time), dc.time, rtol=1e-6)
 
 
 def test_check_tree_model_names_what_it_cannot_do(arm):
