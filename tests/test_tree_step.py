@@ -37,6 +37,8 @@ def test_pendulum_step_by_hand():
     np.testing.assert_allclose(float(d1.qvel[0]), 0.01 * qacc, rtol=1e-5)
     np.testing.assert_allclose(float(d1.qpos[0]), 0.01 * 0.01 * qacc, rtol=1e-5)  # semi-implicit Euler
     np.testing.assert_allclose(float(d1.time), 0.01, rtol=1e-6)
+    # the same gravity torque as the generalised gravity force at rest: qfrc_bias = -l m g
+    np.testing.assert_allclose(float(ts.make_gravity_bias(m)(mx, jnp.zeros(1))[0]), -9.81, rtol=1e-6)
     # hanging straight down (q = pi/2 rotates +x to -z about +y): no gravity torque
     d2 = jax.jit(step)(mx, mjx.make_data(mx).replace(qpos=jnp.array([np.pi / 2])))
     assert abs(float(d2.qacc[0])) < 1e-4
@@ -79,6 +81,19 @@ def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm):
     np.testing.assert_allclose(np.asarray(b.qpos), dc.qpos, atol=2e-5)  # float32 vs float64
     np.testing.assert_allclose(np.asarray(b.qvel), dc.qvel, atol=2e-3)
     np.testing.assert_allclose(float(b.time), dc.time, rtol=1e-6)
+
+
+def test_gravity_bias_equals_mujoco_at_rest(arm):
+    m, mx = arm
+    r = np.random.default_rng(2)
+    bias = jax.jit(ts.make_gravity_bias(m))
+    d = mujoco.MjData(m)
+    for _ in range(3):
+        d.qpos[:] = r.uniform(-1.5, 1.5, m.nq)
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(np.asarray(bias(mx, jnp.asarray(d.qpos, jnp.float32))), d.qfrc_bias, atol=2e-5)
+        assert np.abs(d.qfrc_bias).max() > 1.0  # the arm's gravity load is tens of N m
 
 
 def test_check_tree_model_names_what_it_cannot_do(arm):

@@ -25,7 +25,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import smooth
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import controller as ctl
@@ -34,6 +33,7 @@ from srcp_jax import model as model_lib
 from srcp_jax import rigid_id
 from srcp_jax.envs import common as _common
 from srcp_jax.envs import lean_step
+from srcp_jax.envs import tree_step
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (re-exported codes)
 
 
@@ -129,6 +129,7 @@ class MJXEnv:
         # qpos/qvel); 'mjx': mjx.step itself
         self.physics_step = physics_step
         self._physics_step = lean_step.physics_step_fn(physics_step, self.m_cpu)
+        self._gravity = tree_step.make_gravity_bias(self.m_cpu)  # the reset's static load
         self.nom_cpu = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(params))
         self.chain = rigid_id.SerialChain.from_model(self.nom_cpu)  # the feed-forward's rigid model
         self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
@@ -207,16 +208,16 @@ class MJXEnv:
 
     def _equilibrium(self, m: mjx.Model, q0: jnp.ndarray) -> mjx.Data:
         """Links at q0 at rest, each motor pre-deflected by the static load its SEA carries: the
-        link-side gravity (RNE at zero velocity: kinematics, com_pos, rne) minus the link joints'
-        own springs (the S1 assist spring). Same load as `mjx.forward`'s qfrc_bias - qfrc_passive
+        link-side gravity (RNE at zero velocity, `tree_step.make_gravity_bias`: the unrolled
+        kinematics and RNE with every velocity term folded away) minus the link joints' own
+        springs (the S1 assist spring). Same load as `mjx.forward`'s qfrc_bias - qfrc_passive
         (tested), without two full forward passes: a reset inside the autoreset step is compiled
         into every collection step. Only qpos is set; the derived fields of the returned Data are
-        not (the next `mjx.step` starts with its own forward)."""
+        not (the next physics step starts with its own kinematics)."""
         d = mjx.make_data(m)
         qpos = d.qpos.at[self.link_qpos].set(q0).at[self.motor_qpos].set(q0)
-        g = smooth.rne(m, smooth.com_pos(m, smooth.kinematics(m, d.replace(qpos=qpos))))
         spring = -m.jnt_stiffness[self.link_jnt] * (q0 - m.qpos_spring[self.link_qpos])
-        load = g.qfrc_bias[self.link_dof] - spring
+        load = self._gravity(m, qpos)[self.link_dof] - spring
         k = m.tendon_stiffness[self.sea_tendons]
         return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / k))
 

@@ -215,17 +215,22 @@ def check_tree_model(m: mujoco.MjModel) -> None:
 
 
 # --------------------------------------------------------------- the step
-def make_tree_step(m: mujoco.MjModel):
-    """-> step(m_mjx, d) -> d, one Euler step of `m` (checked with `check_tree_model`)."""
-    check_tree_model(m)
+def _check_hinge_tree(m: mujoco.MjModel) -> None:
+    problems = []
+    if np.any(m.jnt_type != mujoco.mjtJoint.mjJNT_HINGE):
+        problems.append("a joint is not a hinge")
+    if np.any(np.bincount(m.jnt_bodyid, minlength=m.nbody) > 1):
+        problems.append("a body has more than one joint")
+    if problems:
+        raise ValueError("tree_step does not support this model: " + "; ".join(problems))
+
+
+def _tree_parts(m: mujoco.MjModel):
+    """(kinematics(mx, q) -> (S, Ib), rne(S, Ib, qd) -> qfrc_bias list) for a hinge-only tree:
+    S the world-frame motion axis of each dof, Ib each body's spatial inertia about the origin."""
+    _check_hinge_tree(m)
     nb, nv = m.nbody, m.nv
-    dsbl = m.opt.disableflags
-    ds = mujoco.mjtDisableBit
-    gravity = np.zeros(3) if dsbl & ds.mjDSBL_GRAVITY else np.asarray(m.opt.gravity, np.float64)
-    springs = not dsbl & ds.mjDSBL_SPRING
-    dampers = not dsbl & ds.mjDSBL_DAMPER
-    clamp = not dsbl & ds.mjDSBL_CLAMPCTRL
-    h = float(m.opt.timestep)
+    gravity = np.zeros(3) if m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY else np.asarray(m.opt.gravity)
     parent = [int(p) for p in m.body_parentid]
     body_jnt = {int(b): j for j, b in enumerate(m.jnt_bodyid)}
     body_pos = [tuple(_c(x) for x in m.body_pos[b]) for b in range(nb)]
@@ -233,22 +238,8 @@ def make_tree_step(m: mujoco.MjModel):
     ipos = [tuple(_c(x) for x in m.body_ipos[b]) for b in range(nb)]
     iQ = [_const_mat(_quat2mat(m.body_iquat[b])) for b in range(nb)]
     dof_body = [int(b) for b in m.dof_bodyid]
-    dof_parent = np.asarray(m.dof_parentid)
-    ancestors = [lean_step._ancestors(dof_parent, i) for i in range(nv)]
-    ten = []  # (stiffness idx, [(qposadr, dofadr, coef)], lengthspring lo, hi)
-    for t in range(m.ntendon):
-        adr, num = m.tendon_adr[t], m.tendon_num[t]
-        terms = [(int(m.jnt_qposadr[m.wrap_objid[w]]), int(m.jnt_dofadr[m.wrap_objid[w]]), _c(m.wrap_prm[w]))
-                 for w in range(adr, adr + num)]
-        ten.append((t, terms, float(m.tendon_lengthspring[t, 0]), float(m.tendon_lengthspring[t, 1])))
-    act = [(int(m.jnt_dofadr[m.actuator_trnid[a, 0]]), _c(m.actuator_gear[a, 0]), _c(m.actuator_gainprm[a, 0]),
-            bool(m.actuator_ctrllimited[a]) and clamp, float(m.actuator_ctrlrange[a, 0]),
-            float(m.actuator_ctrlrange[a, 1])) for a in range(m.nu)]
 
-    def step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
-        qpos, qvel = d.qpos, d.qvel
-        q = [qpos[i] for i in range(m.nq)]
-        qd = [qvel[i] for i in range(nv)]
+    def kinematics(mx: mjx.Model, q: list):
         mass, inertia = mx.body_mass, mx.body_inertia
         # kinematics, spatial inertia about the origin, motion subspace S of each dof
         R = [None] * nb
@@ -286,19 +277,12 @@ def make_tree_step(m: mujoco.MjModel):
                  sub(Ic[0, 2], mul(mb, mul(c[0], c[2]))),
                  sub(Ic[1, 2], mul(mb, mul(c[1], c[2]))))
             Ib[b] = (mb, vscale(mb, c), J)
-        # composite inertia of each subtree
-        Ic_tree = list(Ib)
-        for b in range(nb - 1, 0, -1):
-            if parent[b] > 0:
-                Ic_tree[parent[b]] = inertia_add(Ic_tree[parent[b]], Ic_tree[b])
-        # M (+ armature + dt*damping for the implicit damping) as a dict over ancestor pairs
-        Mfull = {}
-        for i in range(nv):
-            F = inertia_mul(Ic_tree[dof_body[i]], S[i])
-            Mfull[i, i] = add(add(sdot(S[i], F), mx.dof_armature[i]), mul(h, mx.dof_damping[i]) if dampers else 0.0)
-            for j in ancestors[i]:
-                Mfull[i, j] = Mfull[j, i] = sdot(S[j], F)
-        # bias: RNE at zero joint acceleration, base accelerating at -g
+        return S, Ib
+
+    def rne(S: list, Ib: list, qd: list) -> list:
+        """qfrc_bias (Coriolis, centrifugal and gravity forces) at zero joint acceleration; pass
+        qd = [0.0] * nv (constants) for the gravity load alone: every velocity term folds away."""
+        # base accelerating at -g
         V = [None] * nb
         A = [None] * nb
         V[0] = (0.0,) * 6
@@ -318,7 +302,66 @@ def make_tree_step(m: mujoco.MjModel):
         for b in range(nb - 1, 0, -1):
             if parent[b] > 0:
                 Fb[parent[b]] = vadd(Fb[parent[b]], Fb[b])
-        frc = [neg(sdot(S[i], Fb[dof_body[i]])) for i in range(nv)]  # -bias
+        return [sdot(S[i], Fb[dof_body[i]]) for i in range(nv)]
+
+    return kinematics, rne
+
+
+def make_gravity_bias(m: mujoco.MjModel):
+    """-> bias(m_mjx, qpos) -> (nv,) generalised gravity force at rest (`qfrc_bias` at qvel = 0, as
+    `smooth.rne` after `kinematics` and `com_pos` gives it), for a hinge-only tree."""
+    kinematics, rne = _tree_parts(m)
+
+    def bias(mx: mjx.Model, qpos: jax.Array) -> jax.Array:
+        S, Ib = kinematics(mx, [qpos[i] for i in range(m.nq)])
+        return jnp.stack([jnp.asarray(b, qpos.dtype) for b in rne(S, Ib, [0.0] * m.nv)])
+
+    return bias
+
+
+def make_tree_step(m: mujoco.MjModel):
+    """-> step(m_mjx, d) -> d, one Euler step of `m` (checked with `check_tree_model`)."""
+    check_tree_model(m)
+    kinematics, rne = _tree_parts(m)
+    nb, nv = m.nbody, m.nv
+    dsbl = m.opt.disableflags
+    ds = mujoco.mjtDisableBit
+    springs = not dsbl & ds.mjDSBL_SPRING
+    dampers = not dsbl & ds.mjDSBL_DAMPER
+    clamp = not dsbl & ds.mjDSBL_CLAMPCTRL
+    h = float(m.opt.timestep)
+    parent = [int(p) for p in m.body_parentid]
+    dof_body = [int(b) for b in m.dof_bodyid]
+    dof_parent = np.asarray(m.dof_parentid)
+    ancestors = [lean_step._ancestors(dof_parent, i) for i in range(nv)]
+    ten = []  # (stiffness idx, [(qposadr, dofadr, coef)], lengthspring lo, hi)
+    for t in range(m.ntendon):
+        adr, num = m.tendon_adr[t], m.tendon_num[t]
+        terms = [(int(m.jnt_qposadr[m.wrap_objid[w]]), int(m.jnt_dofadr[m.wrap_objid[w]]), _c(m.wrap_prm[w]))
+                 for w in range(adr, adr + num)]
+        ten.append((t, terms, float(m.tendon_lengthspring[t, 0]), float(m.tendon_lengthspring[t, 1])))
+    act = [(int(m.jnt_dofadr[m.actuator_trnid[a, 0]]), _c(m.actuator_gear[a, 0]), _c(m.actuator_gainprm[a, 0]),
+            bool(m.actuator_ctrllimited[a]) and clamp, float(m.actuator_ctrlrange[a, 0]),
+            float(m.actuator_ctrlrange[a, 1])) for a in range(m.nu)]
+
+    def step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+        qpos, qvel = d.qpos, d.qvel
+        q = [qpos[i] for i in range(m.nq)]
+        qd = [qvel[i] for i in range(nv)]
+        S, Ib = kinematics(mx, q)
+        # composite inertia of each subtree
+        Ic_tree = list(Ib)
+        for b in range(nb - 1, 0, -1):
+            if parent[b] > 0:
+                Ic_tree[parent[b]] = inertia_add(Ic_tree[parent[b]], Ic_tree[b])
+        # M (+ armature + dt*damping for the implicit damping) as a dict over ancestor pairs
+        Mfull = {}
+        for i in range(nv):
+            F = inertia_mul(Ic_tree[dof_body[i]], S[i])
+            Mfull[i, i] = add(add(sdot(S[i], F), mx.dof_armature[i]), mul(h, mx.dof_damping[i]) if dampers else 0.0)
+            for j in ancestors[i]:
+                Mfull[i, j] = Mfull[j, i] = sdot(S[j], F)
+        frc = [neg(b) for b in rne(S, Ib, qd)]
         # passive forces
         for jn in range(m.njnt):
             if springs:
