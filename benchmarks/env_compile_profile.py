@@ -60,6 +60,21 @@ class MJXPipelineEnv(MJXEnv):
         return mjx.forward(m, d.replace(qpos=qpos))
 
 
+class SmoothResetEnv(MJXEnv):
+    """The session-7 reset: the static gravity load by MJX's kinematics + com_pos + rne (the same
+    load as `tree_step.make_gravity_bias`, which the env uses since session 8)."""
+
+    def _equilibrium(self, m, q0):
+        from mujoco.mjx._src import smooth
+
+        d = mjx.make_data(m)
+        qpos = d.qpos.at[self.link_qpos].set(q0).at[self.motor_qpos].set(q0)
+        g = smooth.rne(m, smooth.com_pos(m, smooth.kinematics(m, d.replace(qpos=qpos))))
+        spring = -m.jnt_stiffness[self.link_jnt] * (q0 - m.qpos_spring[self.link_qpos])
+        load = g.qfrc_bias[self.link_dof] - spring
+        return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / m.tendon_stiffness[self.sea_tendons]))
+
+
 def profile(env, impl: str, n: int) -> list[dict]:
     rng = jax.random.split(jax.random.PRNGKey(0), n)
     s = jax.jit(jax.vmap(env.reset))(rng)
@@ -106,6 +121,8 @@ def main(argv=None):
     ap.add_argument("--compare", action="store_true", help="also the pre-abd9f05 MJX-pipeline feed-forward/reset")
     ap.add_argument("--runtime-steps", type=int, default=0,
                     help="also time this many control steps of one unbatched env per implementation")
+    ap.add_argument("--smooth-reset", action="store_true",
+                    help="also the first --physics-steps entry with the session-7 MJX-stage reset")
     ap.add_argument("--physics-steps", nargs="+", default=["lean"], choices=lean_step.PHYSICS_STEPS,
                     help="physics step(s) of the current env (envs/lean_step.py); each is profiled")
     ap.add_argument("--out", default=None)
@@ -114,6 +131,10 @@ def main(argv=None):
     n = args.num_envs
     envs = [(f"rne+{p}", MJXEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch, physics_step=p))
             for p in args.physics_steps]
+    if args.smooth_reset:
+        p = args.physics_steps[0]
+        envs.append((f"rne+{p}+smooth_reset", SmoothResetEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch,
+                                                            physics_step=p)))
     if args.compare:
         envs.append(("mjx_pipeline", MJXPipelineEnv(bank.q, bank.qd, bank.lengths, ff_batch=args.ff_batch,
                                                     physics_step="mjx")))
