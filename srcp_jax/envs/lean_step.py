@@ -24,6 +24,8 @@ maintained: `qacc` holds the implicit-damping acceleration the step used.
 
 from __future__ import annotations
 
+import operator
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -83,23 +85,31 @@ def tree_solve(parent, M: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
         A[k, k] = M[k, k]
         for i in anc[k]:
             A[k, i] = M[k, i]
+    return jnp.stack(tree_solve_entries(anc, A, [b[i] for i in range(n)]))
+
+
+def tree_solve_entries(anc, A: dict, b: list, sub=operator.sub, mul=operator.mul) -> list:
+    """The L'DL elimination and solve of `tree_solve` on ancestor-pair entries A[k, i] (i an
+    ancestor of k, or i = k) and a list right-hand side; `sub`/`mul` may fold constants
+    (`tree_step`). A is overwritten with the factor."""
+    n = len(b)
     D = [None] * n
     for k in reversed(range(n)):
         D[k] = A[k, k]
         for i in anc[k]:
             tmp = A[k, i] / D[k]
             for j in [i] + anc[i]:
-                A[i, j] = A[i, j] - tmp * A[k, j]
+                A[i, j] = sub(A[i, j], mul(tmp, A[k, j]))
             A[k, i] = tmp
-    x = [b[i] for i in range(n)]
+    x = list(b)
     for k in reversed(range(n)):
         for i in anc[k]:
-            x[i] = x[i] - A[k, i] * x[k]
+            x[i] = sub(x[i], mul(A[k, i], x[k]))
     x = [x[k] / D[k] for k in range(n)]
     for k in range(n):
         for i in anc[k]:
-            x[k] = x[k] - A[k, i] * x[i]
-    return jnp.stack(x)
+            x[k] = sub(x[k], mul(A[k, i], x[i]))
+    return x
 
 
 def lean_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:

@@ -389,32 +389,9 @@ def make_tree_step(m: mujoco.MjModel):
             frc[i] = add(frc[i], mul(mul(gear, gain), u))
         frc = [add(frc[i], d.qfrc_applied[i]) for i in range(nv)]
         # (M + dt D) qacc = frc by the tree L'DL, then semi-implicit Euler
-        qacc = _tree_solve_dict(dof_parent, ancestors, Mfull, frc)
+        qacc = lean_step.tree_solve_entries(ancestors, dict(Mfull), frc, sub=sub, mul=mul)
         qacc = jnp.stack([jnp.asarray(a, qvel.dtype) for a in qacc])
         qvel1 = qvel + h * qacc
         return d.replace(qpos=qpos + h * qvel1, qvel=qvel1, qacc=qacc, time=d.time + h)
 
     return step
-
-
-def _tree_solve_dict(parent, anc, M: dict, b: list) -> list:
-    """`lean_step.tree_solve` on a dict of ancestor-pair entries and a list right-hand side."""
-    n = len(b)
-    A = dict(M)
-    D = [None] * n
-    for k in reversed(range(n)):
-        D[k] = A[k, k]
-        for i in anc[k]:
-            tmp = A[k, i] / D[k]
-            for j in [i] + anc[i]:
-                A[i, j] = sub(A[i, j], mul(tmp, A[k, j]))
-            A[k, i] = tmp
-    x = list(b)
-    for k in reversed(range(n)):
-        for i in anc[k]:
-            x[i] = sub(x[i], mul(A[k, i], x[k]))
-    x = [x[k] / D[k] for k in range(n)]
-    for k in range(n):
-        for i in anc[k]:
-            x[k] = sub(x[k], mul(A[k, i], x[i]))
-    return x
