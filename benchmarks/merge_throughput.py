@@ -1,0 +1,74 @@
+"""Merge the JSON files of one `benchmarks/env_throughput.py` run (e.g. the parts written by
+`benchmarks/gpu_env_suite.sh` on the device) into `benchmarks/results/env_throughput.json`.
+
+    python benchmarks/merge_throughput.py --run h100_session9 /path/to/a_full_lean.json /path/to/b_phys.json
+
+Each row gets `run`; the run's provenance (commit, packages, device, seeds, config hash of each
+part) goes under `runs[<name>]`. Refuses a run name already present, parts from different
+commits or devices, and files without rows, so nothing already committed is overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from srcp_jax import provenance  # noqa: E402
+
+
+def merge(target: dict, run: str, parts: list[tuple[str, dict]]) -> dict:
+    if run in target.get("runs", {}):
+        raise ValueError(f"run {run!r} is already in the results; pick a new name")
+    if not parts:
+        raise ValueError("no part files given")
+    for path, p in parts:
+        if not isinstance(p, dict) or not isinstance(p.get("rows"), list) or not p["rows"]:
+            raise ValueError(f"{path}: no rows (not an env_throughput.py result?)")
+    for key in ("git_commit", "device"):
+        seen = {p.get(key) for _, p in parts}
+        if len(seen) != 1:
+            raise ValueError(f"parts disagree on {key}: {sorted(map(str, seen))}")
+    first = parts[0][1]
+    out = dict(target)
+    out["rows"] = list(target.get("rows", [])) + [dict(r, run=run) for _, p in parts for r in p["rows"]]
+    out["runs"] = dict(target.get("runs", {}))
+    out["runs"][run] = {"git_commit": first["git_commit"], "packages": first.get("packages"),
+                        "device": first["device"], "seeds": first.get("seeds"),
+                        "parts": {os.path.basename(path): {"config_hash": p.get("config_hash"), "config": p.get("config")}
+                                  for path, p in parts}}
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True, help="name of this run, e.g. h100_session9")
+    ap.add_argument("--into", default="benchmarks/results/env_throughput.json")
+    ap.add_argument("parts", nargs="+")
+    args = ap.parse_args(argv)
+    parts = []
+    for path in args.parts:
+        try:
+            with open(path) as f:
+                parts.append((path, json.load(f)))
+        except (OSError, json.JSONDecodeError) as e:
+            sys.exit(f"error: cannot read {path}: {e}")
+    with open(args.into) as f:
+        target = json.load(f)
+    try:
+        out = merge(target, args.run, parts)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    provenance.write_json(args.into, out)
+    new = [r for r in out["rows"] if r.get("run") == args.run]
+    print(f"{len(new)} rows of run {args.run!r} merged into {args.into}")
+    for r in new:
+        v = "error" if "error" in r else f"{r['control_steps_per_s']:.3g} control steps/s, compile {r['compile_s']:.1f} s"
+        print(f"| {r['workload']} | {r['backend']} | {r.get('physics_step', '')} | {r['num_envs']} | {v} |")
+
+
+if __name__ == "__main__":
+    main()
