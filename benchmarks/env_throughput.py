@@ -134,6 +134,7 @@ def main(argv=None):
     ap.add_argument("--bank", type=int, default=64, help="trajectories in the on-device bank")
     ap.add_argument("--skip-full", action="store_true")
     ap.add_argument("--skip-physics", action="store_true", help="full env rows only")
+    ap.add_argument("--skip-batch", action="store_true", help="no mujoco.batch row (e.g. already measured in this run)")
     ap.add_argument("--warp", action="store_true", help="also physics-only under impl='warp' (needs warp-lang)")
     ap.add_argument("--ff-period", type=int, default=1)
     ap.add_argument("--physics-steps", nargs="+", default=["lean", "mjx"], choices=lean_step.PHYSICS_STEPS,
@@ -174,6 +175,8 @@ def main(argv=None):
             except Exception as e:
                 add(workload="physics_only", backend="mjx-warp", construction=c, num_envs=n, physics_step="mjx",
                     error=repr(e)[:300])
+        if args.skip_batch:
+            continue
         ps, _ = bench_physics_batch(m, args.batch_envs, substeps, args.reps)
         add(workload="physics_only", backend=f"mujoco.batch ({os.cpu_count()} threads)", construction=c,
             num_envs=args.batch_envs, physics_steps_per_s=ps, control_steps_per_s=ps / substeps, compile_s=0.0)

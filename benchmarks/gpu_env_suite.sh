@@ -1,20 +1,24 @@
 #!/usr/bin/env bash
 # The MJX env's GPU throughput measurements in priority order, each under its own timeout so a
 # run cut short still leaves the rows it finished (device tool: carry .whl; writes under $OUT).
+# The timeouts add up to 500 s, inside the device tool's 600 s per command with the install.
 #   SRCP_GIT_COMMIT=<sha> bash benchmarks/gpu_env_suite.sh
 # Then, on the development machine:
 #   python benchmarks/merge_throughput.py --run <name> <files_at>/*.json
 set -uo pipefail
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 : "${SRCP_GIT_COMMIT:?set SRCP_GIT_COMMIT: the device copy has no .git}"
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false SRCP_GIT_COMMIT
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-B="python3 benchmarks/env_throughput.py --constructions rotor --steps 10 --reps 3"
-run() { local t=$1 name=$2; shift 2; timeout "$t" $B "$@" --out "$OUT/$name.json" 2>&1 | grep -E "^\| (full|phys)|rror" | tail -6; }
-run 150 a_full_lean --skip-physics --num-envs 16384 65536 --physics-steps lean   # the target
-run 100 b_phys      --skip-full --num-envs 16384 --physics-steps lean mjx        # + mujoco.batch, 16 threads
-run 80  c_phys_tree --skip-full --num-envs 16384 65536 --physics-steps tree
+B=(python3 benchmarks/env_throughput.py --constructions rotor --steps 10 --reps 3)
+run() {  # run <timeout s> <name> <args...>: the rows as they finish, then the exit status (124: timed out)
+    local t=$1 name=$2; shift 2
+    timeout -k 10 "$t" "${B[@]}" "$@" --out "$OUT/$name.json" 2>&1 | grep -E "^\{'workload'|rror" | cut -c1-220
+    echo "$name rc=${PIPESTATUS[0]}"
+}
+run 140 a_full_lean --skip-physics --num-envs 16384 65536 --physics-steps lean   # the target
+run 90  b_phys      --skip-full --num-envs 16384 --physics-steps lean mjx        # + mujoco.batch, all threads
+run 70  c_phys_tree --skip-full --skip-batch --num-envs 16384 --physics-steps tree
 run 90  d_full_mjx  --skip-physics --num-envs 16384 --physics-steps mjx
-run 100 e_full_tree --skip-physics --num-envs 16384 --physics-steps tree
-run 120 f_full_all  --skip-physics --num-envs 1024 4096 --physics-steps lean
+run 110 e_full_tree --skip-physics --num-envs 16384 --physics-steps tree

@@ -4,8 +4,10 @@
     python benchmarks/merge_throughput.py --run h100_session9 /path/to/a_full_lean.json /path/to/b_phys.json
 
 Each row gets `run`; the run's provenance (commit, packages, device, seeds, config hash of each
-part) goes under `runs[<name>]`. Refuses a run name already present, parts from different
-commits or devices, and files without rows, so nothing already committed is overwritten.
+part) goes under `runs[<name>]`. Refuses a run name already present (in `runs` or in any
+row), a part file name given twice, parts from different commits or devices, parts that name no
+commit (or, without --allow-dirty, an uncommitted tree) and files without rows, so nothing already
+committed is overwritten or duplicated.
 """
 
 from __future__ import annotations
@@ -20,11 +22,15 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from srcp_jax import provenance  # noqa: E402
 
 
-def merge(target: dict, run: str, parts: list[tuple[str, dict]]) -> dict:
-    if run in target.get("runs", {}):
+def merge(target: dict, run: str, parts: list[tuple[str, dict]], allow_dirty: bool = False) -> dict:
+    if run in target.get("runs", {}) or any(r.get("run") == run for r in target.get("rows", [])):
         raise ValueError(f"run {run!r} is already in the results; pick a new name")
     if not parts:
         raise ValueError("no part files given")
+    names = [os.path.basename(path) for path, _ in parts]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"part file names given more than once: {dup}")
     for path, p in parts:
         if not isinstance(p, dict) or not isinstance(p.get("rows"), list) or not p["rows"]:
             raise ValueError(f"{path}: no rows (not an env_throughput.py result?)")
@@ -33,6 +39,11 @@ def merge(target: dict, run: str, parts: list[tuple[str, dict]]) -> dict:
         if len(seen) != 1:
             raise ValueError(f"parts disagree on {key}: {sorted(map(str, seen))}")
     first = parts[0][1]
+    commit = str(first.get("git_commit"))
+    if commit in ("None", "unknown", "HEAD", ""):
+        raise ValueError(f"the parts name no commit (git_commit = {commit!r}): set SRCP_GIT_COMMIT on the device")
+    if commit.endswith("-dirty") and not allow_dirty:
+        raise ValueError(f"the parts come from an uncommitted tree ({commit}); pass --allow-dirty to merge anyway")
     out = dict(target)
     out["rows"] = list(target.get("rows", [])) + [dict(r, run=run) for _, p in parts for r in p["rows"]]
     out["runs"] = dict(target.get("runs", {}))
@@ -47,6 +58,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True, help="name of this run, e.g. h100_session9")
     ap.add_argument("--into", default="benchmarks/results/env_throughput.json")
+    ap.add_argument("--allow-dirty", action="store_true", help="accept parts recorded from an uncommitted tree")
     ap.add_argument("parts", nargs="+")
     args = ap.parse_args(argv)
     parts = []
@@ -59,7 +71,7 @@ def main(argv=None):
     with open(args.into) as f:
         target = json.load(f)
     try:
-        out = merge(target, args.run, parts)
+        out = merge(target, args.run, parts, allow_dirty=args.allow_dirty)
     except ValueError as e:
         sys.exit(f"error: {e}")
     provenance.write_json(args.into, out)

@@ -37,6 +37,15 @@ def test_merge_refuses_a_taken_name_mixed_parts_and_empty_files(tmp_path):
         mt.merge(target, "old", [("a", _part())])
     with pytest.raises(ValueError, match="disagree on git_commit"):
         mt.merge(target, "new", [("a", _part()), ("b", _part(commit="fff0000"))])
+    with pytest.raises(ValueError, match="more than once"):
+        mt.merge(target, "new", [("x/a.json", _part()), ("y/a.json", _part())])
+    with pytest.raises(ValueError, match="already in the results"):
+        mt.merge({"rows": [{"run": "r0"}], "runs": {}}, "r0", [("a", _part())])
+    with pytest.raises(ValueError, match="name no commit"):
+        mt.merge(target, "new", [("a", _part(commit="unknown"))])
+    with pytest.raises(ValueError, match="uncommitted"):
+        mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))])
+    assert mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))], allow_dirty=True)["rows"]
     with pytest.raises(ValueError, match="no rows"):
         mt.merge(target, "new", [("a", {"rows": []})])
     bad = tmp_path / "bad.json"

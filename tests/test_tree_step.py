@@ -10,7 +10,6 @@ import pytest
 from mujoco import mjx
 
 from srcp_jax import model as model_lib
-from srcp_jax.envs import lean_step
 from srcp_jax.envs import tree_step as ts
 
 PENDULUM = """<mujoco><option timestep="0.01" integrator="Euler"><flag contact="disable" limit="disable"
@@ -19,9 +18,12 @@ PENDULUM = """<mujoco><option timestep="0.01" integrator="Euler"><flag contact="
  <actuator><motor joint="unnamed_joint_0" gear="1" ctrlrange="-3 3" ctrllimited="true"/></actuator></mujoco>"""
 
 
+def _pendulum_xml():
+    return PENDULUM.replace('joint="unnamed_joint_0"', 'joint="j"').replace('<joint type', '<joint name="j" type')
+
+
 def _pendulum():
-    xml = PENDULUM.replace('joint="unnamed_joint_0"', 'joint="j"').replace('<joint type', '<joint name="j" type')
-    return mujoco.MjModel.from_xml_string(xml)
+    return mujoco.MjModel.from_xml_string(_pendulum_xml())
 
 
 def test_pendulum_step_by_hand():
@@ -50,10 +52,18 @@ def arm():
     return m, mjx.put_model(m)
 
 
-def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm):
+@pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
+def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm, x64):
     # the eight per-episode fields the MJX env randomises are read from the mjx.Model argument;
-    # reference: MuJoCo C (float64) with the same fields set on a copy of the MjModel
+    # reference: MuJoCo C (float64) with the same fields set on a copy of the MjModel.
+    # float64: the same equations, so rounding only (measured 2e-14 rad, 1e-12 rad/s); float32:
+    # single-precision rounding through 50 steps of a stiff model (measured 8e-6 rad, 5e-4 rad/s)
     m, _ = arm
+    with jax.enable_x64(x64):
+        _compare_with_mujoco(m, x64)
+
+
+def _compare_with_mujoco(m, x64):
     r = np.random.default_rng(1)
     mc = copy.deepcopy(m)
     mc.body_mass[:] *= r.uniform(0.9, 1.1, m.nbody)
@@ -65,7 +75,7 @@ def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm):
     mc.jnt_stiffness[:] *= 1.1
     mc.qpos_spring[:] += 0.05
     mujoco.mj_setConst(mc, mujoco.MjData(mc))  # MuJoCo C caches armature in dof_M0 at compile time
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    f32 = lambda a: jnp.asarray(a, jnp.float64 if x64 else jnp.float32)  # noqa: E731
     mx = mjx.put_model(m).replace(**{k: f32(getattr(mc, k)) for k in (
         "body_mass", "body_inertia", "tendon_stiffness", "tendon_damping", "dof_armature", "dof_damping",
         "jnt_stiffness", "qpos_spring")})
@@ -78,20 +88,27 @@ def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm):
     dc.qpos[:], dc.qvel[:], dc.ctrl[:], dc.qfrc_applied[:] = qpos, qvel, ctrl, frc
     mujoco.mj_step(mc, dc, 50)
     assert np.abs(dc.qpos - qpos).max() > 1e-2  # the arm moved
-    np.testing.assert_allclose(np.asarray(b.qpos), dc.qpos, atol=2e-5)  # float32 vs float64
-    np.testing.assert_allclose(np.asarray(b.qvel), dc.qvel, atol=2e-3)
+    tol_q, tol_v = (1e-10, 1e-8) if x64 else (2e-5, 2e-3)
+    assert b.qpos.dtype == (jnp.float64 if x64 else jnp.float32)
+    np.testing.assert_allclose(np.asarray(b.qpos), dc.qpos, atol=tol_q)
+    np.testing.assert_allclose(np.asarray(b.qvel), dc.qvel, atol=tol_v)
     np.testing.assert_allclose(float(b.time), dc.time, rtol=1e-6)
 
 
 def test_gravity_bias_equals_mujoco_at_rest(arm):
+    # masses and inertias read from the mjx.Model: scaled in both models, not in the one the bias was built from
     m, mx = arm
     r = np.random.default_rng(2)
+    mc = copy.deepcopy(m)
+    mc.body_mass[:] *= r.uniform(0.7, 1.3, m.nbody)
+    mc.body_inertia[:] *= r.uniform(0.7, 1.3, (m.nbody, 1))
+    mx = mx.replace(body_mass=jnp.asarray(mc.body_mass, jnp.float32), body_inertia=jnp.asarray(mc.body_inertia, jnp.float32))
     bias = jax.jit(ts.make_gravity_bias(m))
-    d = mujoco.MjData(m)
+    d = mujoco.MjData(mc)
     for _ in range(3):
         d.qpos[:] = r.uniform(-1.5, 1.5, m.nq)
         d.qvel[:] = 0.0
-        mujoco.mj_forward(m, d)
+        mujoco.mj_forward(mc, d)
         np.testing.assert_allclose(np.asarray(bias(mx, jnp.asarray(d.qpos, jnp.float32))), d.qfrc_bias, atol=2e-5)
         assert np.abs(d.qfrc_bias).max() > 1.0  # the arm's gravity load is tens of N m
 
@@ -109,4 +126,11 @@ def test_check_tree_model_names_what_it_cannot_do(arm):
         '<joint type', '<joint name="j" type'))
     with pytest.raises(ValueError, match="bias"):
         ts.check_tree_model(biased)
-    assert callable(lean_step.physics_step_fn("tree", m))
+    damped = mujoco.MjModel.from_xml_string(PENDULUM.replace('<motor joint="unnamed_joint_0" gear="1"',
+                                                             '<motor joint="j" gear="1" damping="0.5"').replace(
+        '<joint type', '<joint name="j" type'))
+    with pytest.raises(ValueError, match="actuator_damping is non-zero"):
+        ts.check_tree_model(damped)
+    poly = mujoco.MjModel.from_xml_string(_pendulum_xml().replace('<joint name="j"', '<joint name="j" stiffness="3 1 .5"'))
+    with pytest.raises(ValueError, match="jnt_stiffnesspoly is non-zero"):
+        ts.check_tree_model(poly)

@@ -27,9 +27,12 @@ episode (body_mass, body_inertia, tendon_stiffness, tendon_damping, dof_armature
 jnt_stiffness, qpos_spring). Everything else (geometry, axes, tendon coefficients and spring
 lengths, actuator gains and ranges, gravity, timestep) is taken from the `MjModel` given to
 `make_tree_step` and baked into the graph. From `mjx.Data` it reads qpos, qvel, ctrl and
-qfrc_applied and writes qpos, qvel, qacc and time; the other fields are left as they were (no
-kinematics, inertia or force fields are maintained). `check_tree_model` refuses, naming the
-feature, any model outside this (on top of `lean_step.check_lean_model`).
+qfrc_applied (not xfrc_applied) and writes qpos, qvel, qacc and time; the other fields are left as
+they were (no kinematics, inertia or force fields are maintained). `check_tree_model` refuses,
+naming them, the model features it knows the step leaves out (on top of
+`lean_step.check_lean_model`): more than one joint per body, non-joint tendons or transmissions,
+non-fixed gains, actuator bias, force limits, actuator damping or armature, the polynomial
+spring/damper terms, disabled actuator groups, mocap bodies, gravity compensation, fluid forces.
 """
 
 from __future__ import annotations
@@ -188,7 +191,8 @@ def sdot(u, f) -> Num:
 
 # --------------------------------------------------------------- model check
 def check_tree_model(m: mujoco.MjModel) -> None:
-    """Raise ValueError naming the first feature of `m` that `tree_step` would get wrong."""
+    """Raise ValueError naming every feature of `m` that `tree_step` would get wrong (after
+    `lean_step.check_lean_model`, which raises first for the features it covers)."""
     lean_step.check_lean_model(m)
     problems = []
     if np.any(np.bincount(m.jnt_bodyid, minlength=m.nbody) > 1):
@@ -210,6 +214,16 @@ def check_tree_model(m: mujoco.MjModel) -> None:
         problems.append("gravity compensation is non-zero")
     if m.opt.density != 0 or m.opt.viscosity != 0:
         problems.append("fluid forces are enabled (density/viscosity)")
+    # MuJoCo 4 fields the step does not model (absent in older versions: skipped there)
+    for field in ("jnt_stiffnesspoly", "dof_dampingpoly", "tendon_stiffnesspoly", "tendon_dampingpoly",
+                  "actuator_damping", "actuator_dampingpoly", "actuator_armature"):
+        v = getattr(m, field, None)
+        if v is not None and np.size(v) and np.any(np.asarray(v) != 0):
+            problems.append(f"{field} is non-zero")
+    if getattr(m.opt, "disableactuator", 0):
+        problems.append("actuator groups are disabled (opt.disableactuator)")
+    if m.nmocap:
+        problems.append(f"nmocap = {m.nmocap} (must be 0)")
     if problems:
         raise ValueError("tree_step does not support this model: " + "; ".join(problems))
 
