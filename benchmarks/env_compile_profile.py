@@ -64,15 +64,15 @@ class SmoothResetEnv(MJXEnv):
     """The session-7 reset: the static gravity load by MJX's kinematics + com_pos + rne (the same
     load as `tree_step.make_gravity_bias`, which the env uses since session 8)."""
 
-    def _equilibrium(self, m, q0):
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
         from mujoco.mjx._src import smooth
 
-        d = mjx.make_data(m)
-        qpos = d.qpos.at[self.link_qpos].set(q0).at[self.motor_qpos].set(q0)
-        g = smooth.rne(m, smooth.com_pos(m, smooth.kinematics(m, d.replace(qpos=qpos))))
-        spring = -m.jnt_stiffness[self.link_jnt] * (q0 - m.qpos_spring[self.link_qpos])
-        load = g.qfrc_bias[self.link_dof] - spring
-        return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / m.tendon_stiffness[self.sea_tendons]))
+        def gravity(m, qpos):
+            d = mjx.make_data(m).replace(qpos=qpos)
+            return smooth.rne(m, smooth.com_pos(m, smooth.kinematics(m, d))).qfrc_bias
+
+        self._gravity = gravity
 
 
 def profile(env, impl: str, n: int) -> list[dict]:

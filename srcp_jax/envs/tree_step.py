@@ -72,10 +72,6 @@ def add(a: Num, b: Num) -> Num:
     return a + b
 
 
-def neg(a: Num) -> Num:
-    return -a
-
-
 def sub(a: Num, b: Num) -> Num:
     if _const(b) and b == 0.0:
         return a
@@ -194,9 +190,7 @@ def check_tree_model(m: mujoco.MjModel) -> None:
     """Raise ValueError naming every feature of `m` that `tree_step` would get wrong (after
     `lean_step.check_lean_model`, which raises first for the features it covers)."""
     lean_step.check_lean_model(m)
-    problems = []
-    if np.any(np.bincount(m.jnt_bodyid, minlength=m.nbody) > 1):
-        problems.append("a body has more than one joint")
+    problems = _hinge_tree_problems(m)
     if m.ntendon and np.any(m.wrap_type != mujoco.mjtWrap.mjWRAP_JOINT):
         problems.append("a tendon is not a fixed (joint) tendon")
     if m.nu:
@@ -229,12 +223,17 @@ def check_tree_model(m: mujoco.MjModel) -> None:
 
 
 # --------------------------------------------------------------- the step
-def _check_hinge_tree(m: mujoco.MjModel) -> None:
+def _hinge_tree_problems(m: mujoco.MjModel) -> list:
     problems = []
     if np.any(m.jnt_type != mujoco.mjtJoint.mjJNT_HINGE):
         problems.append("a joint is not a hinge")
     if np.any(np.bincount(m.jnt_bodyid, minlength=m.nbody) > 1):
         problems.append("a body has more than one joint")
+    return problems
+
+
+def _check_hinge_tree(m: mujoco.MjModel) -> None:
+    problems = _hinge_tree_problems(m)
     if problems:
         raise ValueError("tree_step does not support this model: " + "; ".join(problems))
 
@@ -375,7 +374,7 @@ def make_tree_step(m: mujoco.MjModel):
             Mfull[i, i] = add(add(sdot(S[i], F), mx.dof_armature[i]), mul(h, mx.dof_damping[i]) if dampers else 0.0)
             for j in ancestors[i]:
                 Mfull[i, j] = Mfull[j, i] = sdot(S[j], F)
-        frc = [neg(b) for b in rne(S, Ib, qd)]
+        frc = [-b for b in rne(S, Ib, qd)]
         # passive forces
         for jn in range(m.njnt):
             if springs:
@@ -403,7 +402,7 @@ def make_tree_step(m: mujoco.MjModel):
             frc[i] = add(frc[i], mul(mul(gear, gain), u))
         frc = [add(frc[i], d.qfrc_applied[i]) for i in range(nv)]
         # (M + dt D) qacc = frc by the tree L'DL, then semi-implicit Euler
-        qacc = lean_step.tree_solve_entries(ancestors, dict(Mfull), frc, sub=sub, mul=mul)
+        qacc = lean_step.tree_solve_entries(ancestors, Mfull, frc, sub=sub, mul=mul)
         qacc = jnp.stack([jnp.asarray(a, qvel.dtype) for a in qacc])
         qvel1 = qvel + h * qacc
         return d.replace(qpos=qpos + h * qvel1, qvel=qvel1, qacc=qacc, time=d.time + h)
