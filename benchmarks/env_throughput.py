@@ -1,9 +1,11 @@
 """Throughput of the MJX env (model + 1 kHz vendor ID controller + MDP) and physics-only
 throughput under MJX and `mujoco.batch`, side by side in one run.
 
-    python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --out benchmarks/results/env_throughput.json
+    python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --out runs/env_throughput.json
+    python benchmarks/merge_throughput.py --run <name> runs/env_throughput.json   # into the committed results
 
-Rows: workload (full_env | physics_only), backend, physics_step (lean | mjx | tree), construction, device, num_envs,
+Writes {rows, git_commit, packages, device, seeds, config, config_hash}; it refuses to write over
+a merged results file (a list of rows, e.g. benchmarks/results/env_throughput.json). Rows: workload (full_env | physics_only), backend, physics_step (lean | mjx | tree), construction, device, num_envs,
 physics_steps_per_s, control_steps_per_s, compile_s, peak_gpu_bytes. Prints a table last.
 """
 
@@ -140,8 +142,19 @@ def main(argv=None):
     ap.add_argument("--physics-steps", nargs="+", default=["lean", "mjx"], choices=lean_step.PHYSICS_STEPS,
                     help="'mjx': mjx.step; 'lean': mjx.step without the stages this model leaves empty; "
                          "'tree': the same equations unrolled body by body (envs/tree_step.py)")
-    ap.add_argument("--out", default="benchmarks/results/env_throughput.json")
+    ap.add_argument("--out", default="runs/env_throughput.json")
     args = ap.parse_args(argv)
+    if os.path.exists(args.out):
+        import json
+
+        try:
+            with open(args.out) as f:
+                merged = isinstance(json.load(f), list)
+        except (OSError, ValueError):
+            merged = False
+        if merged:
+            ap.error(f"--out {args.out} is a merged results file (a list of rows): write this run elsewhere "
+                     "and add it with benchmarks/merge_throughput.py")
     dev = provenance.device_string()
     rows = []
     params = model_lib.ArmParams()

@@ -3,11 +3,13 @@
 
     python benchmarks/merge_throughput.py --run h100_session9 /path/to/a_full_lean.json /path/to/b_phys.json
 
-Each row gets `run`; the run's provenance (commit, packages, device, seeds, config hash of each
-part) goes under `runs[<name>]`. Refuses a run name already present (in `runs` or in any
-row), a part file name given twice, parts from different commits or devices, parts that name no
-commit (or, without --allow-dirty, an uncommitted tree) and files without rows, so nothing already
-committed is overwritten or duplicated.
+The results file is a list of rows (the issue's format). Each merged row carries its run's name
+(`run`), the part file it came from (`part`) and that part's provenance (git commit, packages,
+device, seeds, config and its hash), so every row can be checked and rerun on its own. Refuses a
+run name already present in any row, a part file name given twice, parts from different commits or
+devices, parts that name no commit (or, without --allow-dirty, an uncommitted tree), files without
+rows and a results file that is not a list, so nothing already committed is overwritten or
+duplicated.
 """
 
 from __future__ import annotations
@@ -22,8 +24,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from srcp_jax import provenance  # noqa: E402
 
 
-def merge(target: dict, run: str, parts: list[tuple[str, dict]], allow_dirty: bool = False) -> dict:
-    if run in target.get("runs", {}) or any(r.get("run") == run for r in target.get("rows", [])):
+PROVENANCE = ("git_commit", "packages", "device", "seeds", "config_hash", "config")
+
+
+def merge(target: list, run: str, parts: list[tuple[str, dict]], allow_dirty: bool = False) -> list:
+    if not isinstance(target, list) or not all(isinstance(r, dict) for r in target):
+        raise ValueError("the results file is not a list of rows")
+    if any(r.get("run") == run for r in target):
         raise ValueError(f"run {run!r} is already in the results; pick a new name")
     if not parts:
         raise ValueError("no part files given")
@@ -38,20 +45,14 @@ def merge(target: dict, run: str, parts: list[tuple[str, dict]], allow_dirty: bo
         seen = {p.get(key) for _, p in parts}
         if len(seen) != 1:
             raise ValueError(f"parts disagree on {key}: {sorted(map(str, seen))}")
-    first = parts[0][1]
-    commit = str(first.get("git_commit"))
+    commit = str(parts[0][1].get("git_commit"))
     if commit in ("None", "unknown", "HEAD", ""):
         raise ValueError(f"the parts name no commit (git_commit = {commit!r}): set SRCP_GIT_COMMIT on the device")
     if commit.endswith("-dirty") and not allow_dirty:
         raise ValueError(f"the parts come from an uncommitted tree ({commit}); pass --allow-dirty to merge anyway")
-    out = dict(target)
-    out["rows"] = list(target.get("rows", [])) + [dict(r, run=run) for _, p in parts for r in p["rows"]]
-    out["runs"] = dict(target.get("runs", {}))
-    out["runs"][run] = {"git_commit": first["git_commit"], "packages": first.get("packages"),
-                        "device": first["device"], "seeds": first.get("seeds"),
-                        "parts": {os.path.basename(path): {"config_hash": p.get("config_hash"), "config": p.get("config")}
-                                  for path, p in parts}}
-    return out
+    new = [{**{k: p.get(k) for k in PROVENANCE}, **r, "run": run, "part": os.path.basename(path)}
+           for path, p in parts for r in p["rows"]]
+    return list(target) + new
 
 
 def main(argv=None):
@@ -75,7 +76,7 @@ def main(argv=None):
     except ValueError as e:
         sys.exit(f"error: {e}")
     provenance.write_json(args.into, out)
-    new = [r for r in out["rows"] if r.get("run") == args.run]
+    new = [r for r in out if r.get("run") == args.run]
     print(f"{len(new)} rows of run {args.run!r} merged into {args.into}")
     for r in new:
         v = "error" if "error" in r else f"{r['control_steps_per_s']:.3g} control steps/s, compile {r['compile_s']:.1f} s"

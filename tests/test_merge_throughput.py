@@ -19,20 +19,22 @@ def _part(commit="abc1234", device="gpu: H100 x1", n=16384, cps=1000.0):
 
 def test_merge_adds_rows_with_the_run_name_and_keeps_old_ones(tmp_path):
     into = tmp_path / "env_throughput.json"
-    into.write_text(json.dumps({"note": "n", "rows": [{"run": "old", "num_envs": 1}], "runs": {"old": {}}}))
+    into.write_text(json.dumps([{"run": "old", "num_envs": 1}]))
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     a.write_text(json.dumps(_part(n=16384)))
     b.write_text(json.dumps(_part(n=65536, cps=2000.0)))
     mt.main(["--run", "new", "--into", str(into), str(a), str(b)])
     out = json.loads(into.read_text())
-    assert [r["run"] for r in out["rows"]] == ["old", "new", "new"]
-    assert [r["num_envs"] for r in out["rows"]] == [1, 16384, 65536]
-    assert out["runs"]["new"]["git_commit"] == "abc1234" and set(out["runs"]["new"]["parts"]) == {"a.json", "b.json"}
-    assert out["note"] == "n" and "old" in out["runs"]
+    assert isinstance(out, list) and [r["run"] for r in out] == ["old", "new", "new"]
+    assert [r["num_envs"] for r in out] == [1, 16384, 65536]
+    assert [r.get("part") for r in out] == [None, "a.json", "b.json"]
+    assert all(r["git_commit"] == "abc1234" and r["device"] == "gpu: H100 x1" and r["config_hash"] == "h"
+               for r in out[1:])
+    assert out[0] == {"run": "old", "num_envs": 1}
 
 
 def test_merge_refuses_a_taken_name_mixed_parts_and_empty_files(tmp_path):
-    target = {"rows": [], "runs": {"old": {}}}
+    target = [{"run": "old", "num_envs": 1}]
     with pytest.raises(ValueError, match="already in the results"):
         mt.merge(target, "old", [("a", _part())])
     with pytest.raises(ValueError, match="disagree on git_commit"):
@@ -40,12 +42,14 @@ def test_merge_refuses_a_taken_name_mixed_parts_and_empty_files(tmp_path):
     with pytest.raises(ValueError, match="more than once"):
         mt.merge(target, "new", [("x/a.json", _part()), ("y/a.json", _part())])
     with pytest.raises(ValueError, match="already in the results"):
-        mt.merge({"rows": [{"run": "r0"}], "runs": {}}, "r0", [("a", _part())])
+        mt.merge([{"run": "r0"}], "r0", [("a", _part())])
+    with pytest.raises(ValueError, match="not a list of rows"):
+        mt.merge({"rows": [], "runs": {}}, "new", [("a", _part())])
     with pytest.raises(ValueError, match="name no commit"):
         mt.merge(target, "new", [("a", _part(commit="unknown"))])
     with pytest.raises(ValueError, match="uncommitted"):
         mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))])
-    assert mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))], allow_dirty=True)["rows"]
+    assert len(mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))], allow_dirty=True)) == 2
     with pytest.raises(ValueError, match="no rows"):
         mt.merge(target, "new", [("a", {"rows": []})])
     bad = tmp_path / "bad.json"
@@ -55,3 +59,13 @@ def test_merge_refuses_a_taken_name_mixed_parts_and_empty_files(tmp_path):
     with pytest.raises(SystemExit, match="cannot read"):
         mt.main(["--run", "new", "--into", str(into), str(bad)])
     assert json.loads(into.read_text()) == target  # untouched
+
+
+def test_env_throughput_refuses_to_write_over_a_merged_results_file(tmp_path):
+    import env_throughput
+
+    merged = tmp_path / "env_throughput.json"
+    merged.write_text(json.dumps([{"run": "old", "num_envs": 1}]))
+    with pytest.raises(SystemExit):
+        env_throughput.main(["--out", str(merged), "--num-envs", "1"])
+    assert json.loads(merged.read_text()) == [{"run": "old", "num_envs": 1}]  # untouched
