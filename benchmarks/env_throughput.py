@@ -5,13 +5,16 @@ throughput under MJX and `mujoco.batch`, side by side in one run.
     python benchmarks/merge_throughput.py --run <name> runs/env_throughput.json   # into the committed results
 
 Writes {rows, git_commit, packages, device, seeds, config, config_hash}; it refuses to write over
-a merged results file (a list of rows, e.g. benchmarks/results/env_throughput.json). Rows: workload (full_env | physics_only), backend, physics_step (lean | mjx | tree), construction, device, num_envs,
-physics_steps_per_s, control_steps_per_s, compile_s, peak_gpu_bytes. Prints a table last.
+a merged results file (a list of rows, e.g. benchmarks/results/env_throughput.json). Rows:
+workload (full_env | physics_only), backend, physics_step (lean | mjx | tree), construction,
+device, num_envs, physics_steps_per_s, control_steps_per_s, compile_s, peak_gpu_bytes. Prints a
+table last.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -145,8 +148,6 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/env_throughput.json")
     args = ap.parse_args(argv)
     if os.path.exists(args.out):
-        import json
-
         try:
             with open(args.out) as f:
                 merged = isinstance(json.load(f), list)

@@ -76,7 +76,7 @@ def main(argv=None):
     except ValueError as e:
         sys.exit(f"error: {e}")
     provenance.write_json(args.into, out)
-    new = [r for r in out if r.get("run") == args.run]
+    new = out[len(target):]
     print(f"{len(new)} rows of run {args.run!r} merged into {args.into}")
     for r in new:
         v = "error" if "error" in r else f"{r['control_steps_per_s']:.3g} control steps/s, compile {r['compile_s']:.1f} s"

@@ -121,14 +121,12 @@ def test_check_tree_model_names_what_it_cannot_do(arm):
         '<worldbody><body><joint axis="1 0 0"/><joint axis="0 1 0"/><geom size=".1"/></body></worldbody></mujoco>')
     with pytest.raises(ValueError, match="more than one joint"):
         ts.check_tree_model(two)
-    biased = mujoco.MjModel.from_xml_string(PENDULUM.replace('<motor joint="unnamed_joint_0" gear="1"',
-                                                             '<position joint="j" kp="10"').replace(
-        '<joint type', '<joint name="j" type'))
+    biased = mujoco.MjModel.from_xml_string(_pendulum_xml().replace('<motor joint="j" gear="1"',
+                                                                    '<position joint="j" kp="10"'))
     with pytest.raises(ValueError, match="bias"):
         ts.check_tree_model(biased)
-    damped = mujoco.MjModel.from_xml_string(PENDULUM.replace('<motor joint="unnamed_joint_0" gear="1"',
-                                                             '<motor joint="j" gear="1" damping="0.5"').replace(
-        '<joint type', '<joint name="j" type'))
+    damped = mujoco.MjModel.from_xml_string(_pendulum_xml().replace('<motor joint="j" gear="1"',
+                                                                    '<motor joint="j" gear="1" damping="0.5"'))
     with pytest.raises(ValueError, match="actuator_damping is non-zero"):
         ts.check_tree_model(damped)
     poly = mujoco.MjModel.from_xml_string(_pendulum_xml().replace('<joint name="j"', '<joint name="j" stiffness="3 1 .5"'))
