@@ -7,8 +7,24 @@ inside its limit), sampled at the 20 Hz policy rate.
 
 from __future__ import annotations
 
+import gc
+import os
+import shutil
+import sys
+import tempfile
+
 import numpy as np
 import pytest
+
+# One persistent XLA compilation cache per test session, shared by pytest-xdist workers and by the
+# subprocesses the CLI tests start (they inherit the environment): a program that several tests (or
+# processes) build identically is compiled once. Set before jax is imported; a cache directory the
+# user already chose (JAX_COMPILATION_CACHE_DIR) is kept and never deleted.
+_CACHE_CREATED = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE_CREATED = tempfile.mkdtemp(prefix="srcp_jax_test_xla_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_CREATED
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
 
 from srcp_jax import baxter_facts as bf
 
@@ -48,3 +64,32 @@ def fast_traj():
 def short_traj():
     """12 points (0.55 s), 0.1 rad on every joint: the MJX parity trajectory."""
     return neutral_move(0.1, 0.55)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_CREATED is not None and not hasattr(config, "workerinput"):  # the process that made it
+        shutil.rmtree(_CACHE_CREATED, ignore_errors=True)
+
+
+# The longest files (measured with --durations on a 2-core machine) are collected first, so that
+# with `-n 2 --dist loadfile` neither worker is left with a long file at the end; the rest keep
+# pytest's order. test_distributed.py first: its four subprocesses use both cores anyway.
+_LONGEST_FIRST = ("test_distributed.py", "test_agent.py", "test_online.py", "test_pretrain.py",
+                  "test_coarse_sim.py", "test_tree_step.py", "test_mjx_env.py", "test_checkpoint.py",
+                  "test_reproduce.py", "test_lean_step.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: order within a file kept
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _drop_compiled_programs():
+    """After each test file, drop jax's in-memory compiled programs, so that a worker's memory stays
+    bounded by one file's programs (a later file that needs one again reads it from the persistent
+    cache instead of recompiling)."""
+    yield
+    if "jax" in sys.modules:
+        sys.modules["jax"].clear_caches()
+    gc.collect()

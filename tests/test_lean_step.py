@@ -47,23 +47,26 @@ def arm():
     return m, mjx.put_model(m)
 
 
-def test_lean_step_equals_mjx_step_over_50_steps(arm):
+def test_lean_step_equals_mujoco_over_50_steps(arm):
+    # reference: MuJoCo C (float64) on the same model and state; the lean step runs in float32, so
+    # single-precision rounding through 50 steps of a stiff model (measured 7e-7 rad, 7e-5 rad/s).
+    # MuJoCo C rather than mjx.step: the same reference the tree step is checked against, and no
+    # second (slow) CPU compile of the full MJX pipeline
     m, mx = arm
     r = np.random.default_rng(1)
-    d = mjx.make_data(mx).replace(
-        qpos=jnp.asarray(r.uniform(-1, 1, m.nq), jnp.float32), qvel=jnp.asarray(r.uniform(-2, 2, m.nv), jnp.float32),
-        ctrl=jnp.asarray(r.uniform(-20, 20, m.nu), jnp.float32),
-        qfrc_applied=jnp.asarray(r.uniform(-1, 1, m.nv), jnp.float32))
-
-    def run(step, d):
-        return jax.lax.scan(lambda d, _: (step(mx, d), None), d, None, length=50)[0]
-
-    a = jax.jit(lambda d: run(mjx.step, d))(d)
-    b = jax.jit(lambda d: run(ls.lean_step, d))(d)
-    assert float(jnp.abs(a.qpos - d.qpos).max()) > 1e-2  # the arm moved
-    np.testing.assert_allclose(np.asarray(b.qpos), np.asarray(a.qpos), atol=2e-5)
-    np.testing.assert_allclose(np.asarray(b.qvel), np.asarray(a.qvel), atol=2e-3)
-    np.testing.assert_allclose(float(b.time), float(a.time), rtol=1e-6)
+    qpos, qvel = r.uniform(-1, 1, m.nq), r.uniform(-2, 2, m.nv)
+    ctrl, frc = r.uniform(-20, 20, m.nu), r.uniform(-1, 1, m.nv)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    d = mjx.make_data(mx).replace(qpos=f32(qpos), qvel=f32(qvel), ctrl=f32(ctrl), qfrc_applied=f32(frc))
+    b = jax.jit(lambda d: jax.lax.scan(lambda d, _: (ls.lean_step(mx, d), None), d, None, length=50)[0])(d)
+    dc = mujoco.MjData(m)
+    dc.qpos[:], dc.qvel[:], dc.ctrl[:], dc.qfrc_applied[:] = qpos, qvel, ctrl, frc
+    mujoco.mj_step(m, dc, 50)
+    assert np.abs(dc.qpos - qpos).max() > 1e-2  # the arm moved
+    assert b.qpos.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(b.qpos), dc.qpos, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(b.qvel), dc.qvel, atol=2e-3)
+    np.testing.assert_allclose(float(b.time), dc.time, rtol=1e-6)
 
 
 def test_check_lean_model_names_what_it_cannot_do(arm):
