@@ -32,6 +32,17 @@ DT = 0.05
 DIRECTION = np.array([1.0, 1.0, 1.0, 1.0, 1.0, -1.0, 1.0])
 
 
+def mujoco_rollout(m, qpos, qvel, ctrl, qfrc_applied, steps: int):
+    """MuJoCo C (float64) from the given state and inputs after `steps` mj_step calls: the
+    reference the JAX physics steps (lean, tree) are checked against."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], d.ctrl[:], d.qfrc_applied[:] = qpos, qvel, ctrl, qfrc_applied
+    mujoco.mj_step(m, d, steps)
+    return d
+
+
 def min_jerk(q0, q1, duration: float, dt: float = DT):
     """(q, qd) of shape (round(duration/dt) + 1, 7): q0 -> q1 in `duration` s, at rest at both ends."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
@@ -67,7 +78,7 @@ def short_traj():
 
 
 def pytest_unconfigure(config):
-    if _CACHE_CREATED is not None and not hasattr(config, "workerinput"):  # the process that made it
+    if _CACHE_CREATED is not None:  # this process made it (xdist workers inherit the variable)
         shutil.rmtree(_CACHE_CREATED, ignore_errors=True)
 
 

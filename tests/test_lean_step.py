@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from conftest import mujoco_rollout
 from srcp_jax import model as model_lib
 from srcp_jax.envs import lean_step as ls
 
@@ -59,9 +60,7 @@ def test_lean_step_equals_mujoco_over_50_steps(arm):
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     d = mjx.make_data(mx).replace(qpos=f32(qpos), qvel=f32(qvel), ctrl=f32(ctrl), qfrc_applied=f32(frc))
     b = jax.jit(lambda d: jax.lax.scan(lambda d, _: (ls.lean_step(mx, d), None), d, None, length=50)[0])(d)
-    dc = mujoco.MjData(m)
-    dc.qpos[:], dc.qvel[:], dc.ctrl[:], dc.qfrc_applied[:] = qpos, qvel, ctrl, frc
-    mujoco.mj_step(m, dc, 50)
+    dc = mujoco_rollout(m, qpos, qvel, ctrl, frc, 50)
     assert np.abs(dc.qpos - qpos).max() > 1e-2  # the arm moved
     assert b.qpos.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(b.qpos), dc.qpos, atol=2e-5)

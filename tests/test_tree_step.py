@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from conftest import mujoco_rollout
 from srcp_jax import model as model_lib
 from srcp_jax.envs import tree_step as ts
 
@@ -84,9 +85,7 @@ def _compare_with_mujoco(m, x64):
     d = mjx.make_data(mx).replace(qpos=f32(qpos), qvel=f32(qvel), ctrl=f32(ctrl), qfrc_applied=f32(frc))
     tree = ts.make_tree_step(m)
     b = jax.jit(lambda d: jax.lax.scan(lambda d, _: (tree(mx, d), None), d, None, length=50)[0])(d)
-    dc = mujoco.MjData(mc)
-    dc.qpos[:], dc.qvel[:], dc.ctrl[:], dc.qfrc_applied[:] = qpos, qvel, ctrl, frc
-    mujoco.mj_step(mc, dc, 50)
+    dc = mujoco_rollout(mc, qpos, qvel, ctrl, frc, 50)
     assert np.abs(dc.qpos - qpos).max() > 1e-2  # the arm moved
     tol_q, tol_v = (1e-10, 1e-8) if x64 else (2e-5, 2e-3)
     assert b.qpos.dtype == (jnp.float64 if x64 else jnp.float32)
