@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The MJX env's GPU throughput measurements in priority order, each under its own timeout so a
 # run cut short still leaves the rows it finished (device tool: carry .whl; writes under $OUT).
-# The timeouts add up to 500 s, inside the device tool's 600 s per command with the install.
+# The timeouts add up to 540 s, inside the device tool's 600 s per command with the install.
 #   SRCP_GIT_COMMIT=<sha> bash benchmarks/gpu_env_suite.sh
 # Then, on the development machine:
 #   python benchmarks/merge_throughput.py --run <name> <files_at>/*.json
@@ -17,8 +17,10 @@ run() {  # run <timeout s> <name> <args...>: the rows as they finish, then the e
     timeout -k 10 "$t" "${B[@]}" "$@" --out "$OUT/$name.json" 2>&1 | grep -E "^\{'workload'|rror" | cut -c1-220
     echo "$name rc=${PIPESTATUS[0]}"
 }
-run 140 a_full_lean --skip-physics --num-envs 16384 65536 --physics-steps lean   # the target
-run 90  b_phys      --skip-full --num-envs 16384 --physics-steps lean mjx        # + mujoco.batch, all threads
-run 70  c_phys_tree --skip-full --skip-batch --num-envs 16384 --physics-steps tree
-run 90  d_full_mjx  --skip-physics --num-envs 16384 --physics-steps mjx
-run 110 e_full_tree --skip-physics --num-envs 16384 --physics-steps tree
+# the env's GPU numerics: parity with the CPU robot (tree step by default), lean/tree vs MuJoCo C
+timeout -k 10 100 python3 -m pytest -q -p no:cacheprovider tests/test_mjx_env.py tests/test_tree_step.py \
+    tests/test_lean_step.py 2>&1 | tail -4
+run 140 a_full_tree --skip-physics --num-envs 1024 4096 16384 65536 --physics-steps tree  # the default on GPU
+run 130 b_phys      --skip-full --num-envs 16384 65536 --physics-steps tree lean mjx  # + mujoco.batch, all threads
+run 100 c_full_lean --skip-physics --num-envs 16384 65536 --physics-steps lean
+run 70  d_full_mjx  --skip-physics --num-envs 16384 --physics-steps mjx

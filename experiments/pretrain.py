@@ -134,10 +134,12 @@ def build_envs(env_info: dict):
                                      run=env_info.get("train_run", 0))
         eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
         dr = RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
-        env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr)
+        step = env_info.get("physics_step", "auto")  # older checkpoints: the default
+        env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr,
+                     physics_step=step)
         # evaluation always on the NOMINAL model (randomisation off), whatever the training env does
         eval_env = MJXEnv(eval_set.q, eval_set.qd, eval_set.lengths, mdp_cfg=mdp_cfg,
-                          randomization=RandomizationConfig(enabled=False))
+                          randomization=RandomizationConfig(enabled=False), physics_step=step)
         return env, eval_env
     raise ValueError(f"unknown env kind {kind!r}")
 
@@ -252,6 +254,8 @@ def main(argv=None):
     ap.add_argument("--train-run", type=int, default=0, help="mjx: training set of run r (seed TRAIN_SEED_BASE + r)")
     ap.add_argument("--cache-dir", default="data/trajectories", help="mjx: trajectory cache")
     ap.add_argument("--randomize", action="store_true", help="mjx: per-episode domain randomisation")
+    ap.add_argument("--physics-step", choices=("auto", "lean", "tree", "mjx"), default="auto",
+                    help="mjx: physics step implementation, same physics (auto: tree on GPU, lean on CPU)")
     ap.add_argument("--no-tqdm", action="store_true")
     ap.add_argument("--devices", type=int, default=1,
                     help="data-parallel over this many devices (0: all; 1: single-device path)")
@@ -338,13 +342,15 @@ def main(argv=None):
             env_info.update(train_bank_seed=0, eval_bank_seed=1)
         else:
             env_info.update(train_run=args.train_run, cache_dir=args.cache_dir, randomize=args.randomize,
-                            eval_set="validation")
+                            eval_set="validation", physics_step=args.physics_step)
         mutable = {}
 
     out = args.out or f"results/pretrain_{kind}"
     t0 = time.perf_counter()
     env, eval_env = build_envs(env_info)
     env_build_s = time.perf_counter() - t0
+    if kind == "mjx":
+        print(f"MJX env: physics step {env.physics_step!r} on {jax.default_backend()}")
     trainer_cls, trainer_kwargs = Pretrainer, {}
     if sharded:
         trainer_cls = dist.ShardedPretrainer

@@ -250,3 +250,22 @@ def test_reset_equilibrium_is_the_cpu_static_equilibrium(env, bank):
     want = model_lib.static_equilibrium(m, idx, q0, d.qfrc_bias[idx.link_dof] - spring)
     got = np.asarray(jax.jit(env._equilibrium)(env._model(env.nominal_phys()), jnp.asarray(q0, jnp.float32)).qpos)
     np.testing.assert_allclose(got, want, atol=2e-6)
+
+
+def test_physics_and_controller_matmuls_are_full_float32(env):
+    """Every matmul the env's reset and step trace carries precision HIGHEST, so a GPU cannot
+    run them as TF32: on an H100 the default precision moved the parity episode's observations
+    by 4.3e-2 (> OBS_TOL); with HIGHEST the parity test passes there. A plain jnp matmul traced
+    next to the env's gets DEFAULT, so the check can tell them apart."""
+    s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    u = jax.ShapeDtypeStruct((mdp.ACTION_SIZE,), jnp.float32)
+    texts = {"reset": jax.jit(env.reset).lower(jax.random.PRNGKey(0)).as_text(),
+             "step": jax.jit(env.step).lower(s, u).as_text()}
+    for name, text in texts.items():
+        dots = [ln for ln in text.splitlines() if "dot_general" in ln]
+        if name == "step":  # the reset's static load is elementwise (tree_step.make_gravity_bias)
+            assert len(dots) > 10, f"step: {len(dots)} dot_general traced (the check would be vacuous)"
+        loose = [ln.strip()[:160] for ln in dots if "precision = [HIGHEST, HIGHEST]" not in ln]
+        assert not loose, f"{name}: {len(loose)} of {len(dots)} matmuls not at HIGHEST, e.g. {loose[0]}"
+    plain = jax.jit(lambda a: a @ a).lower(jnp.ones((3, 3))).as_text()
+    assert "precision = [HIGHEST, HIGHEST]" not in plain and "dot_general" in plain

@@ -25,6 +25,7 @@ maintained: `qacc` holds the implicit-damping acceleration the step used.
 from __future__ import annotations
 
 import operator
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -134,15 +135,27 @@ def lean_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return _fwd._advance(m, d, d.act_dot, qacc)
 
 
+def default_physics_step(backend: Optional[str] = None) -> str:
+    """The physics step 'auto' resolves to: 'tree' on accelerators (fastest there: measured on an
+    H100, benchmarks/results/env_throughput.json), 'lean' on CPU, where XLA takes ~25 s to
+    compile the tree step's unrolled program against a few seconds for the lean step's."""
+    return "lean" if (backend or jax.default_backend()) == "cpu" else "tree"
+
+
 def physics_step_fn(name: str, m: mujoco.MjModel):
-    """'lean' (checked against `m`), 'tree' (`envs/tree_step.py`, checked and built from `m`) or
-    'mjx' -> step(m_mjx, d) -> d."""
+    """'lean' (checked against `m`), 'tree' (`envs/tree_step.py`, checked and built from `m`),
+    'mjx' or 'auto' (`default_physics_step`) -> step(m_mjx, d) -> d, traced with full-float32
+    matmuls (`envs.common.full_precision`)."""
+    from srcp_jax.envs import common
+
+    if name == "auto":
+        name = default_physics_step()
     if name == "mjx":
-        return mjx.step
+        return common.full_precision(mjx.step)
     if name == "tree":
         from srcp_jax.envs import tree_step  # imports this module
-        return tree_step.make_tree_step(m)
+        return common.full_precision(tree_step.make_tree_step(m))
     if name == "lean":
         check_lean_model(m)
-        return lean_step
-    raise ValueError(f"physics step must be one of {PHYSICS_STEPS}, got {name!r}")
+        return common.full_precision(lean_step)
+    raise ValueError(f"physics step must be one of {PHYSICS_STEPS + ('auto',)}, got {name!r}")

@@ -105,7 +105,7 @@ class MJXEnv:
                  randomization: RandomizationConfig = RandomizationConfig(),
                  path_tolerance: float = 0.35, limit_margin: float = 0.02,
                  construction: str = "rotor", ff_batch: Optional[str] = None, latency_steps: int = 0,
-                 physics_step: str = "lean"):
+                 physics_step: str = "auto"):
         if ctl_cfg.kind != "id":
             raise ValueError("the MJX env runs the vendor ID controller (kind='id')")
         # command latency (inner steps) of the un-randomised env (nominal_phys); e.g. a fitted
@@ -126,7 +126,10 @@ class MJXEnv:
             raise ValueError("the MJX env uses the 'rotor' construction (link hinge = encoder)")
         self.mx = mjx.put_model(self.m_cpu)
         # 'lean': mjx.step without the stages this model leaves empty (envs/lean_step.py; same
-        # qpos/qvel); 'mjx': mjx.step itself
+        # qpos/qvel); 'tree': the same physics unrolled body by body (envs/tree_step.py); 'mjx':
+        # mjx.step itself; 'auto': tree on accelerators, lean on CPU (lean_step.default_physics_step)
+        if physics_step == "auto":
+            physics_step = lean_step.default_physics_step()
         self.physics_step = physics_step
         self._physics_step = lean_step.physics_step_fn(physics_step, self.m_cpu)
         self._gravity = tree_step.make_gravity_bias(self.m_cpu)  # the reset's static load
@@ -260,6 +263,7 @@ class MJXEnv:
         return d
 
     # ------------------------------------------------------------------ API
+    @_common.full_precision  # no TF32 in the physics / controller on GPUs (envs/common.py)
     def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> EnvState:
         rng, k_traj, k_phys, k_obs = jax.random.split(rng, 4)
         if traj is None:
@@ -276,6 +280,7 @@ class MJXEnv:
                         t=jnp.int32(0), obs=obs, reward=jnp.float32(0.0), terminal=jnp.bool_(False),
                         truncated=jnp.bool_(False), metrics=metrics, rng=rng)
 
+    @_common.full_precision
     def step(self, state: EnvState, u: jnp.ndarray) -> EnvState:
         cfg = self.mdp_cfg
         rng, k_phys, k_obs = jax.random.split(state.rng, 3)
