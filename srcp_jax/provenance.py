@@ -13,15 +13,24 @@ from pathlib import Path
 
 
 def git_commit(root: str | None = None) -> str:
-    """HEAD (+ '-dirty'); where there is no repository (a copy of the tree on a device machine),
-    the commit named by $SRCP_GIT_COMMIT, marked as such, else 'unknown'."""
+    """HEAD (+ '-dirty'), or the commit named by $SRCP_GIT_COMMIT where one is set (marked as
+    such), else 'unknown'. The variable wins over git: a copy of the tree on a device machine may
+    carry stale git metadata (in session 11 the copy's .git was the session's first HEAD, so a
+    later commit's tree read as '<first HEAD>-dirty')."""
     root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     told = os.environ.get("SRCP_GIT_COMMIT")
-    fallback = f"{told} (from SRCP_GIT_COMMIT)" if told else "unknown"
+    if told:
+        return f"{told} (from SRCP_GIT_COMMIT)"
     try:
         res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
         if res.returncode != 0:
-            return fallback
+            return "unknown"
+        sha = res.stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (sha or "unknown") + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
         sha = res.stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
                                capture_output=True, text=True, timeout=10).stdout.strip()

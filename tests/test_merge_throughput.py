@@ -69,3 +69,17 @@ def test_env_throughput_refuses_to_write_over_a_merged_results_file(tmp_path):
     with pytest.raises(SystemExit):
         env_throughput.main(["--out", str(merged), "--num-envs", "1"])
     assert json.loads(merged.read_text()) == [{"run": "old", "num_envs": 1}]  # untouched
+
+
+def test_git_commit_prefers_the_named_commit_over_the_copy_s_git(monkeypatch):
+    """On a device machine the copy's .git can be stale, so $SRCP_GIT_COMMIT wins; without it the
+    recorded commit is this checkout's HEAD (40 hex digits, + '-dirty' for an uncommitted tree)."""
+    import re
+
+    from srcp_jax import provenance
+
+    monkeypatch.setenv("SRCP_GIT_COMMIT", "cd956bb")
+    assert provenance.git_commit() == "cd956bb (from SRCP_GIT_COMMIT)"
+    monkeypatch.delenv("SRCP_GIT_COMMIT")
+    got = provenance.git_commit()
+    assert got == "unknown" or re.fullmatch(r"[0-9a-f]{40}(-dirty)?", got), got
