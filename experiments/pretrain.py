@@ -112,6 +112,14 @@ def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[st
 # ------------------------------------------------------------------------------------------------
 
 
+def resolve_physics_step(name) -> str:
+    """The physics step a fresh MJX run records in its env config: 'auto' (or none given) becomes
+    the step it resolves to on this backend, so a checkpoint names the step that trained it."""
+    from srcp_jax.envs import lean_step
+
+    return lean_step.default_physics_step() if name in (None, "auto") else name
+
+
 def build_envs(env_info: dict):
     """(train env, eval env) from a JSON-able description (also stored in checkpoints)."""
     kind = env_info["kind"]
@@ -134,7 +142,7 @@ def build_envs(env_info: dict):
                                      run=env_info.get("train_run", 0))
         eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
         dr = RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
-        step = env_info.get("physics_step", "auto")  # older checkpoints: the default
+        step = env_info.get("physics_step", "lean")  # checkpoints before session 11: lean, the default then
         env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr,
                      physics_step=step)
         # evaluation always on the NOMINAL model (randomisation off), whatever the training env does
@@ -254,8 +262,9 @@ def main(argv=None):
     ap.add_argument("--train-run", type=int, default=0, help="mjx: training set of run r (seed TRAIN_SEED_BASE + r)")
     ap.add_argument("--cache-dir", default="data/trajectories", help="mjx: trajectory cache")
     ap.add_argument("--randomize", action="store_true", help="mjx: per-episode domain randomisation")
-    ap.add_argument("--physics-step", choices=("auto", "lean", "tree", "mjx"), default="auto",
-                    help="mjx: physics step implementation, same physics (auto: tree on GPU, lean on CPU)")
+    ap.add_argument("--physics-step", choices=("auto", "lean", "tree", "mjx"), default=None,
+                    help="mjx: physics step implementation, same physics (default auto: tree on GPU, lean on "
+                         "CPU); the step that ran is saved with the checkpoint and kept on --resume")
     ap.add_argument("--no-tqdm", action="store_true")
     ap.add_argument("--devices", type=int, default=1,
                     help="data-parallel over this many devices (0: all; 1: single-device path)")
@@ -295,7 +304,9 @@ def main(argv=None):
         fixed = {"--env": args.env is not None and args.env != env_info.get("kind"),
                  "--num-envs": args.num_envs is not None and args.num_envs != pcfg.num_envs,
                  "--seeds": args.seeds is not None and args.seeds != pcfg.num_seeds,
-                 "--seed": args.seed is not None and args.seed != pcfg.seed}
+                 "--seed": args.seed is not None and args.seed != pcfg.seed,
+                 "--physics-step": env_info.get("kind") == "mjx" and args.physics_step not in (None, "auto")
+                                   and args.physics_step != env_info.get("physics_step", "lean")}
         bad = [k for k, differs in fixed.items() if differs]
         if bad:
             ap.error(f"resuming {path}: {', '.join(bad)} differ from the checkpoint's configs")
@@ -314,9 +325,13 @@ def main(argv=None):
                 ap.error(f"resuming: --override {k} is fixed by the checkpoint (only {ckpt.RESUME_MUTABLE_FIELDS})")
             mutable[name] = getattr(p2, name)
         kind = env_info["kind"]
+        if args.physics_step is not None and kind != "mjx":
+            ap.error(f"--physics-step applies to --env mjx only (the checkpoint's env is {kind!r})")
         print(f"resuming from {path} ({meta['env_steps']} env steps per seed)")
     else:
         kind = args.env or "toy"
+        if args.physics_step is not None and kind != "mjx":
+            ap.error(f"--physics-step applies to --env mjx only, got --env {kind}")
         pcfg = PretrainConfig()
         if kind == "toy":  # CPU-sized defaults for the toy env (overridable)
             pcfg = dataclasses.replace(pcfg, num_envs=64, batch_size=256, updates_per_iteration=16,
@@ -342,7 +357,7 @@ def main(argv=None):
             env_info.update(train_bank_seed=0, eval_bank_seed=1)
         else:
             env_info.update(train_run=args.train_run, cache_dir=args.cache_dir, randomize=args.randomize,
-                            eval_set="validation", physics_step=args.physics_step)
+                            eval_set="validation", physics_step=resolve_physics_step(args.physics_step))
         mutable = {}
 
     out = args.out or f"results/pretrain_{kind}"

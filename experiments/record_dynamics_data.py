@@ -69,7 +69,7 @@ def main(argv=None):
 
         rand = RandomizationConfig(enabled=bool(args.randomize))
         env = MJXEnv(trajs.q, trajs.qd, trajs.lengths, randomization=rand)
-        info = {"class": "MJXEnv", "randomize": bool(args.randomize)}
+        info = {"class": "MJXEnv", "randomize": bool(args.randomize), "physics_step": env.physics_step}
         ds = dd.record_env(env, trajs, args.n, args.correction_scale, args.seed, batch_size=args.batch_size,
                            tau_range=tuple(args.tau_range), robot_info=info, out=args.out, progress=progress)
     else:

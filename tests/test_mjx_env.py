@@ -252,20 +252,36 @@ def test_reset_equilibrium_is_the_cpu_static_equilibrium(env, bank):
     np.testing.assert_allclose(got, want, atol=2e-6)
 
 
+def _dots(text):
+    return [ln for ln in text.splitlines() if "dot_general" in ln]
+
+
+def _loose(dots):
+    return [ln.strip()[:160] for ln in dots if "precision = [HIGHEST, HIGHEST]" not in ln]
+
+
 def test_physics_and_controller_matmuls_are_full_float32(env):
-    """Every matmul the env's reset and step trace carries precision HIGHEST, so a GPU cannot
-    run them as TF32: on an H100 the default precision moved the parity episode's observations
-    by 4.3e-2 (> OBS_TOL); with HIGHEST the parity test passes there. A plain jnp matmul traced
-    next to the env's gets DEFAULT, so the check can tell them apart."""
+    """Every matmul the env's reset and step trace carries precision HIGHEST, so a GPU cannot run
+    them as TF32: on an H100 the default precision moved the parity episode's observations by
+    4.3e-2 (> OBS_TOL). The step's matmuls: the feed-forward RNE's 10 (every physics step) plus
+    the physics' own (lean: 75, mjx: 79, tree: none, it is elementwise), each physics step also
+    checked on its own. A plain jnp matmul gets DEFAULT, so the check can tell them apart."""
+    from mujoco import mjx
+
+    from srcp_jax.envs import lean_step
+
     s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     u = jax.ShapeDtypeStruct((mdp.ACTION_SIZE,), jnp.float32)
     texts = {"reset": jax.jit(env.reset).lower(jax.random.PRNGKey(0)).as_text(),
              "step": jax.jit(env.step).lower(s, u).as_text()}
     for name, text in texts.items():
-        dots = [ln for ln in text.splitlines() if "dot_general" in ln]
+        dots = _dots(text)
         if name == "step":  # the reset's static load is elementwise (tree_step.make_gravity_bias)
-            assert len(dots) > 10, f"step: {len(dots)} dot_general traced (the check would be vacuous)"
-        loose = [ln.strip()[:160] for ln in dots if "precision = [HIGHEST, HIGHEST]" not in ln]
-        assert not loose, f"{name}: {len(loose)} of {len(dots)} matmuls not at HIGHEST, e.g. {loose[0]}"
-    plain = jax.jit(lambda a: a @ a).lower(jnp.ones((3, 3))).as_text()
-    assert "precision = [HIGHEST, HIGHEST]" not in plain and "dot_general" in plain
+            assert len(dots) >= 10, f"step ({env.physics_step}): only {len(dots)} dot_general traced"
+        assert not _loose(dots), f"{name}: {len(_loose(dots))} of {len(dots)} not at HIGHEST: {_loose(dots)[0]}"
+    d = mjx.make_data(env.mx)
+    for name, want in (("lean", 75), ("mjx", 79)):
+        dots = _dots(jax.jit(lean_step.physics_step_fn(name, env.m_cpu)).lower(env.mx, d).as_text())
+        assert len(dots) >= want and not _loose(dots), (name, len(dots), _loose(dots)[:1])
+    plain = _dots(jax.jit(lambda a: a @ a).lower(jnp.ones((3, 3))).as_text())
+    assert plain and _loose(plain)

@@ -245,6 +245,14 @@ def test_cli_overrides():
         cli.apply_overrides(SACConfig(), PretrainConfig(), ["policy=gauss"])
 
 
+def test_cli_physics_step_resolves_to_what_runs():
+    # a fresh MJX run records the step 'auto' resolves to on this backend, never 'auto'
+    cli = _cli()
+    want = "lean" if jax.default_backend() == "cpu" else "tree"
+    assert cli.resolve_physics_step(None) == cli.resolve_physics_step("auto") == want
+    assert cli.resolve_physics_step("tree") == "tree"
+
+
 def test_cli_rejects_bad_device_flags(capsys):
     cli = _cli()
     base = ["--env", "toy", "--num-envs", "6", "--steps", "100", "--out", "/nonexistent/never_written"]
@@ -252,7 +260,8 @@ def test_cli_rejects_bad_device_flags(capsys):
              (["--coordinator", "127.0.0.1:1234"], "needs all of --coordinator, --num-processes and --process-id"),
              (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"],
               "--process-id must be in [0, --num-processes=2)"),
-             (["--devices", "64"], "only 1 device(s) visible")]
+             (["--devices", "64"], "only 1 device(s) visible"),
+             (["--physics-step", "tree"], "--physics-step applies to --env mjx only, got --env toy")]
     for extra, msg in cases:
         with pytest.raises(SystemExit) as e:
             cli.main(base + extra)

@@ -17,9 +17,10 @@ def full_precision(fn):
 
     On GPUs JAX's default precision lets float32 matmuls run as TF32 (10-bit mantissa). For the
     physics and the vendor controller's feed-forward this is not a rounding detail: on an H100
-    the MJX env drifted 4.3e-2 (scaled observation units) from the CPU robot over the parity
-    test's episode, against 1e-3 on CPU; with this, the parity test passes on the GPU as well.
-    Network matmuls (agent, learned dynamics) are not wrapped."""
+    the MJX env (lean step) drifted 4.3e-2 (scaled observation units) from the CPU robot over the
+    parity test's episode, against the 1e-3 tolerance; with JAX_DEFAULT_MATMUL_PRECISION=highest
+    (what this sets) it passed, and with this wrapper it passed with the tree step. Network
+    matmuls (agent, learned dynamics) are not wrapped."""
 
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):

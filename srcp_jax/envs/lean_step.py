@@ -136,9 +136,10 @@ def lean_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
 
 
 def default_physics_step(backend: Optional[str] = None) -> str:
-    """The physics step 'auto' resolves to: 'tree' on accelerators (fastest there: measured on an
-    H100, benchmarks/results/env_throughput.json), 'lean' on CPU, where XLA takes ~25 s to
-    compile the tree step's unrolled program against a few seconds for the lean step's."""
+    """The physics step 'auto' resolves to: 'tree' on accelerators (4.2x 'lean' in the full env on
+    an H100, benchmarks/results/env_throughput.json), 'lean' on CPU, where the tree step's unrolled
+    program compiles 7-11 s longer and runs the full env 0.65-0.70x as fast (128 envs, 2-core CPU;
+    benchmarks/results/env_throughput_cpu_tree.json)."""
     return "lean" if (backend or jax.default_backend()) == "cpu" else "tree"
 
 

@@ -224,10 +224,12 @@ class MJXEnv:
         k = m.tendon_stiffness[self.sea_tendons]
         return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / k))
 
+    @_common.full_precision
     def nominal_inverse(self, q, qd, qdd):
         """Inverse dynamics of the nominal rigid model at one point (7,) -> (7,)."""
         return rigid_id.inverse(self.chain, q, qd, qdd)
 
+    @_common.full_precision
     def feedforward(self, q_i, qd_i, qdd_i):
         """Nominal-model ID at the interpolated references (K, 7) -> (K, 7), every ff_period: the
         serial-chain RNE of `srcp_jax.rigid_id` (equal to `mujoco.mj_inverse` on the nominal rigid
@@ -243,6 +245,7 @@ class MJXEnv:
         ff = tau - ctl.s1_spring_estimate(cfg, q_i[sel], xp=jnp)
         return jnp.repeat(ff, cfg.ff_period, axis=0, total_repeat_length=q_i.shape[0])
 
+    @_common.full_precision
     def physics_segment(self, m: mjx.Model, d: mjx.Data, phys: PhysParams, seg_prev, seg, rng):
         """Run the inner 1 kHz loop for one 20 Hz segment (lax.scan over substeps)."""
         cfg = self.ctl_cfg
