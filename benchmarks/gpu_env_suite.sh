@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The MJX env's GPU throughput measurements in priority order, each under its own timeout so a
 # run cut short still leaves the rows it finished (device tool: carry .whl; writes under $OUT).
-# The timeouts add up to 540 s, inside the device tool's 600 s per command with the install.
+# The timeouts add up to 550 s, inside the device tool's 600 s per command with the install.
 #   SRCP_GIT_COMMIT=<sha> bash benchmarks/gpu_env_suite.sh
 # Then, on the development machine:
 #   python benchmarks/merge_throughput.py --run <name> <files_at>/*.json
@@ -18,9 +18,11 @@ run() {  # run <timeout s> <name> <args...>: the rows as they finish, then the e
     echo "$name rc=${PIPESTATUS[0]}"
 }
 # the env's GPU numerics: parity with the CPU robot (tree step by default), lean/tree vs MuJoCo C
-timeout -k 10 100 python3 -m pytest -q -p no:cacheprovider tests/test_mjx_env.py tests/test_tree_step.py \
-    tests/test_lean_step.py 2>&1 | tail -4
+# (session 11: 11 of these tests took 100 s on an H100, the timeout cut the rest)
+timeout -k 10 150 python3 -m pytest -q -rfE -p no:cacheprovider tests/test_mjx_env.py tests/test_tree_step.py \
+    tests/test_lean_step.py 2>&1 | tail -6
+echo "pytest rc=${PIPESTATUS[0]}"
 run 140 a_full_tree --skip-physics --num-envs 1024 4096 16384 65536 --physics-steps tree  # the default on GPU
-run 130 b_phys      --skip-full --num-envs 16384 65536 --physics-steps tree lean mjx  # + mujoco.batch, all threads
-run 100 c_full_lean --skip-physics --num-envs 16384 65536 --physics-steps lean
-run 70  d_full_mjx  --skip-physics --num-envs 16384 --physics-steps mjx
+run 110 b_phys      --skip-full --num-envs 16384 65536 --physics-steps tree lean mjx  # + mujoco.batch, all threads
+run 90  c_full_lean --skip-physics --num-envs 16384 65536 --physics-steps lean
+run 60  d_full_mjx  --skip-physics --num-envs 16384 --physics-steps mjx
