@@ -325,13 +325,9 @@ def main(argv=None):
                 ap.error(f"resuming: --override {k} is fixed by the checkpoint (only {ckpt.RESUME_MUTABLE_FIELDS})")
             mutable[name] = getattr(p2, name)
         kind = env_info["kind"]
-        if args.physics_step is not None and kind != "mjx":
-            ap.error(f"--physics-step applies to --env mjx only (the checkpoint's env is {kind!r})")
         print(f"resuming from {path} ({meta['env_steps']} env steps per seed)")
     else:
         kind = args.env or "toy"
-        if args.physics_step is not None and kind != "mjx":
-            ap.error(f"--physics-step applies to --env mjx only, got --env {kind}")
         pcfg = PretrainConfig()
         if kind == "toy":  # CPU-sized defaults for the toy env (overridable)
             pcfg = dataclasses.replace(pcfg, num_envs=64, batch_size=256, updates_per_iteration=16,
@@ -360,6 +356,8 @@ def main(argv=None):
                             eval_set="validation", physics_step=resolve_physics_step(args.physics_step))
         mutable = {}
 
+    if args.physics_step is not None and kind != "mjx":
+        ap.error(f"--physics-step applies to --env mjx only, got --env {kind}")
     out = args.out or f"results/pretrain_{kind}"
     t0 = time.perf_counter()
     env, eval_env = build_envs(env_info)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srcp_jax import baxter_facts as bf
+from srcp_jax.precision import full_precision
 
 FRAME_NAMES = ("left_arm_mount",) + bf.JOINT_NAMES + ("left_hand",)
 NUM_FRAMES = len(FRAME_NAMES)  # 9
@@ -155,6 +156,7 @@ def _residual(q, target_p, target_r, tool_offset, rot_weight):
     return err, jac
 
 
+@full_precision  # no TF32 on GPUs (srcp_jax/precision.py)
 def ik(
     target_p: jax.Array,
     target_r: jax.Array,

@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from srcp_jax.precision import full_precision
+
 
 def _quat_mat(q: np.ndarray) -> np.ndarray:
     m = np.zeros(9)
@@ -131,6 +133,7 @@ def _axis_rot(axis, angle):
     return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
+@full_precision  # no TF32 on GPUs (srcp_jax/precision.py)
 def inverse(chain: SerialChain, q: jnp.ndarray, qd: jnp.ndarray, qdd: jnp.ndarray) -> jnp.ndarray:
     """Joint torques (n,) = M(q) qdd + c(q, qd) + g(q) for one state (q, qd, qdd each (n,)); vmap
     for batches. Same convention and value as `mujoco.mj_inverse`'s qfrc_inverse (test)."""

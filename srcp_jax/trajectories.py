@@ -82,7 +82,6 @@ from srcp_jax import baxter_facts as bf
 from srcp_jax import kinematics as kin
 from srcp_jax import provenance
 from srcp_jax.configs import check_fields
-from srcp_jax.envs.common import full_precision
 
 FORMAT_VERSION = "srcp_jax.trajectories/1"  # layout of the saved file
 GENERATOR_VERSION = "srcp-traj-1"  # bump when the sampling/IK/time parametrisation changes
@@ -630,7 +629,6 @@ def load(path: PathLike, *, expected_version: Optional[str] = None) -> Trajector
 def _batched_ik(tool_offset: float, n_iters: int, rot_weight: float, margin: float):
     """jit(vmap over poses (vmap over seeds (ik))): (S,3), (S,3,3), (S,R,7) -> (S,R,...)."""
 
-    @full_precision  # float32 matmuls on GPUs too (no TF32), as on the CPU
     def one(p, r, q0):
         return kin.ik(p, r, q0, tool_offset=tool_offset, n_iters=n_iters, rot_weight=rot_weight, limit_margin=margin)
 

@@ -1,33 +1,12 @@
 """Pieces shared by every env backend: auto-reset (a fresh trajectory at every reset, never a
-cached first state), the on-device trajectory bank, and full-float32 matmuls for the physics."""
+cached first state) and the on-device trajectory bank."""
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
 
 from srcp_jax import mdp
-
-
-def full_precision(fn):
-    """Trace `fn` with every matmul at float32 precision (`jax.default_matmul_precision('highest')`;
-    the precision is fixed on each dot when it is traced, so this holds inside any outer jit).
-
-    On GPUs JAX's default precision lets float32 matmuls run as TF32 (10-bit mantissa). For the
-    physics and the vendor controller's feed-forward this is not a rounding detail: on an H100
-    the MJX env (lean step) drifted 4.3e-2 (scaled observation units) from the CPU robot over the
-    parity test's episode, against the 1e-3 tolerance; with JAX_DEFAULT_MATMUL_PRECISION=highest
-    (what this sets) it passed, and with this wrapper it passed with the tree step. Network
-    matmuls (agent, learned dynamics) are not wrapped."""
-
-    @functools.wraps(fn)
-    def wrapped(*args, **kwargs):
-        with jax.default_matmul_precision("highest"):
-            return fn(*args, **kwargs)
-
-    return wrapped
 
 
 def step_autoreset(env, state, u):

@@ -36,6 +36,8 @@ from mujoco.mjx._src import forward as _fwd
 from mujoco.mjx._src import passive as _passive
 from mujoco.mjx._src import smooth as _smooth
 
+from srcp_jax.precision import full_precision
+
 PHYSICS_STEPS = ("lean", "mjx", "tree")
 
 
@@ -144,19 +146,14 @@ def default_physics_step(backend: Optional[str] = None) -> str:
 
 
 def physics_step_fn(name: str, m: mujoco.MjModel):
-    """'lean' (checked against `m`), 'tree' (`envs/tree_step.py`, checked and built from `m`),
-    'mjx' or 'auto' (`default_physics_step`) -> step(m_mjx, d) -> d, traced with full-float32
-    matmuls (`envs.common.full_precision`)."""
-    from srcp_jax.envs import common
-
-    if name == "auto":
-        name = default_physics_step()
+    """'lean' (checked against `m`), 'tree' (`envs/tree_step.py`, checked and built from `m`) or
+    'mjx' -> step(m_mjx, d) -> d, traced with full-float32 matmuls (`precision.full_precision`)."""
     if name == "mjx":
-        return common.full_precision(mjx.step)
+        return full_precision(mjx.step)
     if name == "tree":
         from srcp_jax.envs import tree_step  # imports this module
-        return common.full_precision(tree_step.make_tree_step(m))
+        return full_precision(tree_step.make_tree_step(m))
     if name == "lean":
         check_lean_model(m)
-        return common.full_precision(lean_step)
-    raise ValueError(f"physics step must be one of {PHYSICS_STEPS + ('auto',)}, got {name!r}")
+        return full_precision(lean_step)
+    raise ValueError(f"physics step must be one of {PHYSICS_STEPS}, got {name!r}")

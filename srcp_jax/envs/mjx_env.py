@@ -224,12 +224,10 @@ class MJXEnv:
         k = m.tendon_stiffness[self.sea_tendons]
         return d.replace(qpos=qpos.at[self.motor_qpos].set(q0 + load / k))
 
-    @_common.full_precision
     def nominal_inverse(self, q, qd, qdd):
         """Inverse dynamics of the nominal rigid model at one point (7,) -> (7,)."""
         return rigid_id.inverse(self.chain, q, qd, qdd)
 
-    @_common.full_precision
     def feedforward(self, q_i, qd_i, qdd_i):
         """Nominal-model ID at the interpolated references (K, 7) -> (K, 7), every ff_period: the
         serial-chain RNE of `srcp_jax.rigid_id` (equal to `mujoco.mj_inverse` on the nominal rigid
@@ -245,7 +243,6 @@ class MJXEnv:
         ff = tau - ctl.s1_spring_estimate(cfg, q_i[sel], xp=jnp)
         return jnp.repeat(ff, cfg.ff_period, axis=0, total_repeat_length=q_i.shape[0])
 
-    @_common.full_precision
     def physics_segment(self, m: mjx.Model, d: mjx.Data, phys: PhysParams, seg_prev, seg, rng):
         """Run the inner 1 kHz loop for one 20 Hz segment (lax.scan over substeps)."""
         cfg = self.ctl_cfg
@@ -266,7 +263,6 @@ class MJXEnv:
         return d
 
     # ------------------------------------------------------------------ API
-    @_common.full_precision  # no TF32 in the physics / controller on GPUs (envs/common.py)
     def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> EnvState:
         rng, k_traj, k_phys, k_obs = jax.random.split(rng, 4)
         if traj is None:
@@ -283,7 +279,6 @@ class MJXEnv:
                         t=jnp.int32(0), obs=obs, reward=jnp.float32(0.0), terminal=jnp.bool_(False),
                         truncated=jnp.bool_(False), metrics=metrics, rng=rng)
 
-    @_common.full_precision
     def step(self, state: EnvState, u: jnp.ndarray) -> EnvState:
         cfg = self.mdp_cfg
         rng, k_phys, k_obs = jax.random.split(state.rng, 3)
