@@ -80,3 +80,33 @@ def parse_field_value(raw: str, tp, key: str):
         elem = args[0] if args else float
         return tuple(parse_field_value(x, elem, key) for x in s.split(",") if x.strip())
     raise ValueError(f"--override {key}: unsupported field type {tp}")
+
+
+def apply_overrides(pairs, cfgs: dict, refuse: dict | None = None):
+    """`--override PREFIX.FIELD=VALUE` for every CLI. cfgs: prefix -> config dataclass instance
+    (e.g. 'sac', 'pretrain', 'online', 'mdp', 'env'); a key without prefix goes to the first config
+    that has the field. refuse: {'prefix.field': why} for keys a CLI does not take. Returns
+    (updated cfgs, {prefix.field: value}); ValueError naming the key (and the valid keys)."""
+    out, applied = dict(cfgs), {}
+    refuse = refuse or {}
+    for item in pairs:
+        if "=" not in item:
+            raise ValueError(f"--override expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        prefix, _, name = key.rpartition(".")
+        has = lambda p: any(f.name == name for f in dataclasses.fields(out[p]))  # noqa: E731
+        targets = [prefix] if prefix else [p for p in out if has(p)]
+        if not targets or targets[0] not in out or not has(targets[0]):
+            known = "; ".join(f"{p}.{{{','.join(f.name for f in dataclasses.fields(c))}}}" for p, c in out.items())
+            raise ValueError(f"--override: unknown key {key!r}; valid keys: {known}")
+        p = targets[0]
+        if f"{p}.{name}" in refuse:
+            raise ValueError(f"--override {p}.{name}: {refuse[f'{p}.{name}']}")
+        v = parse_field_value(value, field_types(type(out[p]))[name], key)
+        try:
+            out[p] = dataclasses.replace(out[p], **{name: v})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--override {key}={value}: {e}") from None
+        applied[f"{p}.{name}"] = v
+    return out, applied

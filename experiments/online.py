@@ -50,30 +50,14 @@ from srcp_jax.real_robot import Faults, RealRobot  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cli_types import field_types, parse_field_value  # noqa: E402
+from cli_types import apply_overrides as cli_apply_overrides  # noqa: E402
 
 BASELINE_JSON = "results/baseline_error_stats.json"
 
 
 def apply_overrides(pairs, cfgs: dict):
-    """cfgs: prefix -> dataclass instance; returns the updated dict. Raises ValueError naming the key.
-    A key without prefix goes to the first config that has the field."""
-    out = dict(cfgs)
-    for item in pairs:
-        if "=" not in item:
-            raise ValueError(f"--override expects KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        prefix, _, name = key.rpartition(".")
-        targets = [prefix] if prefix else [p for p in out if any(f.name == name for f in dataclasses.fields(out[p]))]
-        if not targets or targets[0] not in out or not any(f.name == name for f in dataclasses.fields(out[targets[0]])):
-            raise ValueError(f"--override: unknown field {key!r} (configs: {', '.join(out)})")
-        p = targets[0]
-        v = parse_field_value(value, field_types(type(out[p]))[name], key)
-        try:
-            out[p] = dataclasses.replace(out[p], **{name: v})
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"--override {key}={value}: {e}") from None
-    return out
+    """cfgs: prefix -> dataclass instance; returns the updated dict (cli_types.apply_overrides)."""
+    return cli_apply_overrides(pairs, cfgs)[0]
 
 
 def parse_faults(items) -> Faults:
@@ -219,6 +203,8 @@ def main(argv=None):
     except ValueError as e:
         ap.error(str(e))
     ocfg, sac_cfg, mdp_cfg = cfgs["online"], cfgs["sac"], cfgs["mdp"]
+    if not any(o.split("=", 1)[0].strip() in ("sac.action_size", "action_size") for o in args.override):
+        sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))  # 7 without velocity corrections
 
     os.makedirs(args.run_dir, exist_ok=True)
     train_set = trj.standard_set("train", n=args.train_trajectories, cache_dir=args.cache_dir, run=args.train_run)

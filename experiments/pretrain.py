@@ -13,10 +13,11 @@ and a JSON summary.
 generate_trajectories(TrajectoryConfig(), n, seed=TRAIN_SEED_BASE + run); eval bank =
 standard_set('validation') (NEVER the test set).
 
---override key=value sets a PretrainConfig or SACConfig field (prefix 'sac.' or 'pretrain.' to be
-explicit; batch_size, replay_capacity, learning_starts, lr_period_updates are PretrainConfig's,
-which override SACConfig's in pretraining). Values: ints, floats, true/false, none, and
-comma-separated tuples (e.g. sac.actor_hidden_sizes=128,128).
+--override key=value sets a PretrainConfig ('pretrain.'), SACConfig ('sac.'), MDPConfig ('mdp.') or,
+for --env mjx, RandomizationConfig ('env.') field (a key without prefix: the first of these that has
+it; batch_size, replay_capacity, learning_starts, lr_period_updates are PretrainConfig's, which
+override SACConfig's in pretraining). Values: ints, floats, true/false, none, and comma-separated
+tuples (e.g. sac.actor_hidden_sizes=128,128, env.payload_kg=0,1.5). env.enabled=true is --randomize.
 
 --resume: continue from the latest checkpoint in --checkpoint-dir if there is one (configs from the
 checkpoint; only --steps, --eval-every and eval_* / chunk_iterations overrides may change), else
@@ -64,7 +65,7 @@ from srcp_jax.training import distributed as dist  # noqa: E402
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, train  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cli_types import field_types, parse_field_value  # noqa: E402
+from cli_types import apply_overrides as cli_apply_overrides  # noqa: E402
 
 _SHARED = ("batch_size", "replay_capacity", "learning_starts", "lr_period_updates")  # PretrainConfig wins
 
@@ -74,37 +75,21 @@ _SHARED = ("batch_size", "replay_capacity", "learning_starts", "lr_period_update
 # ------------------------------------------------------------------------------------------------
 
 
-def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[str]):
-    """Returns (sac_cfg, pcfg, {key: value}) with the overrides applied; ValueError on bad input."""
-    st, pt = field_types(SACConfig), field_types(PretrainConfig)
-    sac_kw, p_kw, applied = {}, {}, {}
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"--override expects key=value, got {item!r}")
-        key, raw = item.split("=", 1)
-        key = key.strip()
-        target = None
-        if key.startswith("sac."):
-            key, target = key[4:], "sac"
-            if key in _SHARED:
-                raise ValueError(f"--override sac.{key}: in pretraining {key} is PretrainConfig's (use {key}=...)")
-        elif key.startswith("pretrain."):
-            key, target = key[9:], "pretrain"
-        if target is None:
-            target = "pretrain" if key in pt else ("sac" if key in st else None)
-        types = pt if target == "pretrain" else st
-        if target is None or key not in types:
-            known = sorted(set(pt) | set(st))
-            raise ValueError(f"--override: unknown key {key!r}; known: {', '.join(known)}")
-        value = parse_field_value(raw, types[key], key)
-        (p_kw if target == "pretrain" else sac_kw)[key] = value
-        applied[f"{target}.{key}"] = value
-    try:
-        sac_cfg = dataclasses.replace(sac_cfg, **sac_kw)
-        pcfg = dataclasses.replace(pcfg, **p_kw)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"--override: {e}") from None
-    return sac_cfg, pcfg, applied
+def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[str], mdp_cfg=None, env_cfg=None):
+    """(sac_cfg, pcfg, {prefix.key: value}) with the overrides applied, or with mdp_cfg / env_cfg
+    given (MDPConfig, RandomizationConfig) (sac_cfg, pcfg, mdp_cfg, env_cfg, applied); ValueError
+    on bad input. The data-flow fields of `_SHARED` are PretrainConfig's in pretraining."""
+    from srcp_jax.envs.mjx_env import RandomizationConfig
+
+    cfgs = {"pretrain": pcfg, "sac": sac_cfg, "mdp": mdp_cfg or mdp.MDPConfig(), "env": env_cfg or RandomizationConfig()}
+    refuse = {f"sac.{k}": f"in pretraining {k} is PretrainConfig's (use pretrain.{k}=...)" for k in _SHARED}
+    cfgs, applied = cli_apply_overrides(overrides, cfgs, refuse)
+    if mdp_cfg is None and env_cfg is None:
+        bad = [k for k in applied if k.split(".", 1)[0] in ("mdp", "env")]
+        if bad:
+            raise ValueError(f"--override {bad[0]}: not available here")
+        return cfgs["sac"], cfgs["pretrain"], applied
+    return cfgs["sac"], cfgs["pretrain"], cfgs["mdp"], cfgs["env"], applied
 
 
 # ------------------------------------------------------------------------------------------------
@@ -118,6 +103,15 @@ def resolve_physics_step(name) -> str:
     from srcp_jax.envs import lean_step
 
     return lean_step.default_physics_step() if name in (None, "auto") else name
+
+
+def _env_cfg(env_info: dict):
+    """The MJX env's RandomizationConfig of an env description (older ones: the `randomize` flag)."""
+    from srcp_jax.envs.mjx_env import RandomizationConfig
+
+    if "randomization" in env_info:
+        return RandomizationConfig.from_dict(env_info["randomization"])
+    return RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
 
 
 def build_envs(env_info: dict):
@@ -141,7 +135,7 @@ def build_envs(env_info: dict):
         train_set = trj.standard_set("train", n=env_info["train_trajectories"], cache_dir=cache,
                                      run=env_info.get("train_run", 0))
         eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
-        dr = RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
+        dr = _env_cfg(env_info)
         step = env_info.get("physics_step", "lean")  # checkpoints before session 11: lean, the default then
         env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr,
                      physics_step=step)
@@ -316,7 +310,7 @@ def main(argv=None):
         if args.eval_every is not None:
             mutable["eval_every"] = args.eval_every
         try:
-            _, p2, applied = apply_overrides(sac_cfg, pcfg, args.override)
+            _, p2, _, _, applied = apply_overrides(sac_cfg, pcfg, args.override, mdp_cfg, _env_cfg(env_info))
         except ValueError as e:
             ap.error(str(e))
         for k in applied:
@@ -340,19 +334,25 @@ def main(argv=None):
                 kw[f] = getattr(args, a)
         try:
             pcfg = dataclasses.replace(pcfg, **kw)
-            sac_cfg, pcfg, applied = apply_overrides(SACConfig(), pcfg, args.override)
+            sac_cfg, pcfg, mdp_cfg, env_cfg, applied = apply_overrides(
+                SACConfig(), pcfg, args.override, mdp.MDPConfig(), _env_cfg({"randomize": args.randomize}))
         except ValueError as e:
             ap.error(str(e))
+        if kind == "toy" and any(k.startswith("env.") for k in applied):
+            ap.error("env.* overrides (the MJX env's randomisation) apply to --env mjx only")
+        if "sac.action_size" not in applied:  # the policy's action follows the MDP (7 without velocity corrections)
+            sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))
         n_train = args.train_trajectories or (256 if kind == "toy" else 1000)
         n_eval = args.eval_trajectories or (32 if kind == "toy" else 100)
         if pcfg.eval_episodes > n_eval:
             pcfg = dataclasses.replace(pcfg, eval_episodes=n_eval)
         env_info = {"kind": kind, "train_trajectories": n_train, "eval_trajectories": n_eval,
-                    "mdp": mdp.MDPConfig().to_dict()}
+                    "mdp": mdp_cfg.to_dict()}
         if kind == "toy":
             env_info.update(train_bank_seed=0, eval_bank_seed=1)
         else:
-            env_info.update(train_run=args.train_run, cache_dir=args.cache_dir, randomize=args.randomize,
+            env_info.update(train_run=args.train_run, cache_dir=args.cache_dir, randomize=env_cfg.enabled,
+                            randomization=env_cfg.to_dict(),
                             eval_set="validation", physics_step=resolve_physics_step(args.physics_step))
         mutable = {}
 

@@ -54,6 +54,9 @@ Decisions:
     (`reference_window`, index clamped to length - 1, q̇ zeroed for indices >= length).
   * Ablations `include_history=False` / `include_delta=False` zero those slots; the state
     stays 112 long.
+  * Options beyond the paper (defaults = the paper): `correct_velocity=False` (a 7-d action of
+    position corrections, a_v = 0), `a_max_scale_q` (per-joint factor on a_max,q),
+    `err_scale_mult` (a factor on the Δp_o scales, so that a payload's sag does not saturate).
 
 Reward (Eq. 2-4), computed against the UNCORRECTED reference at t+1:
     e_q = Σ_j |q_o^j(t+1) - q_r^j(t+1)| (L1; 'l2': sqrt of the sum of squares), e_v alike,
@@ -90,8 +93,8 @@ Q_PART = slice(0, NUM_JOINTS)
 V_PART = slice(NUM_JOINTS, 2 * NUM_JOINTS)
 
 _REWARD_NORMS = ("l1", "l2")
-_PER_JOINT_FIELDS = ("q_lower", "q_upper", "qd_limit", "qdd_limit", "err_q_scale", "err_v_scale")
-_BOOL_FIELDS = ("use_filter", "include_delta", "include_history")
+_PER_JOINT_FIELDS = ("q_lower", "q_upper", "qd_limit", "qdd_limit", "err_q_scale", "err_v_scale", "a_max_scale_q")
+_BOOL_FIELDS = ("use_filter", "include_delta", "include_history", "correct_velocity")
 _STR_FIELDS = ("reward_norm",)
 
 
@@ -138,6 +141,13 @@ class MDPConfig:
     action_cost: float = 0.0  # ablation: r -= action_cost * mean(|a_applied| / a_max)
     include_delta: bool = True  # ablation: False zeros the Δp_o slot
     include_history: bool = True  # ablation: False zeros the p_o(t-2), a(t-2), p_o(t-1), a(t-1) slots
+    # Options beyond the paper (defaults are the paper's MDP):
+    # False: the policy outputs the 7 position corrections only (u is 7-d, a_v = 0).
+    correct_velocity: bool = True
+    # per-joint factor on a_max,q (e.g. smaller bounds on the wrists, whose errors are small).
+    a_max_scale_q: tuple[float, ...] = (1.0,) * NUM_JOINTS
+    # factor on err_q_scale / err_v_scale, so that Δp_o does not saturate under a payload.
+    err_scale_mult: float = 1.0
 
     def __post_init__(self):
         # Coerce (lists from JSON, numpy arrays) to hashable tuples of floats / floats.
@@ -174,11 +184,11 @@ class MDPConfig:
             bad = [j for j in range(NUM_JOINTS) if not self.q_lower[j] < self.q_upper[j]]
             if bad:
                 errs.append(f"q_lower must be < q_upper for every joint; violated at joints {bad}")
-            for name in ("qd_limit", "qdd_limit", "err_q_scale", "err_v_scale"):
+            for name in ("qd_limit", "qdd_limit", "err_q_scale", "err_v_scale", "a_max_scale_q"):
                 bad = [j for j, x in enumerate(getattr(self, name)) if not x > 0]
                 if bad:
                     errs.append(f"{name} must be > 0 for every joint; violated at joints {bad}")
-        for name in ("dt", "a_max_factor", "filter_cutoff_hz", "obs_clip", "l_q", "l_v"):
+        for name in ("dt", "a_max_factor", "filter_cutoff_hz", "obs_clip", "l_q", "l_v", "err_scale_mult"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 errs.append(f"{name} must be a finite number > 0, got {v}")
@@ -209,19 +219,25 @@ class MDPConfig:
 
     # -- serialisation --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (per-joint tuples become lists)."""
+        """JSON-ready dict (per-joint tuples become lists). Options beyond the paper are written
+        only where they differ from the paper's value, so the paper configuration keeps the hash
+        it had before the options existed."""
         d = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name in OPTION_FIELDS and v == f.default:
+                continue
             d[f.name] = list(v) if isinstance(v, tuple) else v
         return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MDPConfig":
-        """Inverse of `to_dict`. Every field must be present and no other key is accepted."""
+        """Inverse of `to_dict`. Every field must be present and no other key is accepted, except
+        the options beyond the paper (`OPTION_FIELDS`): configs saved before they existed get the
+        paper's values."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
-        missing = sorted(names - set(d))
+        missing = sorted(names - set(d) - set(OPTION_FIELDS))
         if unknown or missing:
             parts = []
             if unknown:
@@ -244,7 +260,7 @@ class MDPConfig:
         config against the env's)."""
         if not isinstance(other, MDPConfig):
             raise TypeError(f"check_compatible expects an MDPConfig, got {type(other).__name__}")
-        a, b = self.to_dict(), other.to_dict()
+        a, b = dataclasses.asdict(self), dataclasses.asdict(other)
         diffs = [f"{k}: {a[k]!r} != {b[k]!r}" for k in a if a[k] != b[k]]
         if diffs:
             raise ValueError(f"incompatible MDPConfig ({len(diffs)} differing fields): " + "; ".join(diffs))
@@ -255,10 +271,32 @@ class MDPConfig:
 # ----------------------------------------------------------------------------------------------
 
 
+OPTION_FIELDS = ("correct_velocity", "a_max_scale_q", "err_scale_mult")
+
+
+def action_dim(cfg: MDPConfig) -> int:
+    """Size of the policy's raw action u: 14 (paper), or 7 without velocity corrections."""
+    return ACTION_SIZE if cfg.correct_velocity else NUM_JOINTS
+
+
+def expand_action(cfg: MDPConfig, u: jnp.ndarray) -> jnp.ndarray:
+    """A 7-d u (position corrections only) -> the 14-d u with u_v = 0.5 (zero velocity
+    correction); a 14-d u is returned as is, with u_v set to 0.5 when velocity correction is off."""
+    u = _f(u)
+    if u.shape[-1] == NUM_JOINTS:
+        return jnp.concatenate([u, jnp.full(u.shape[:-1] + (NUM_JOINTS,), 0.5, u.dtype)], axis=-1)
+    if u.shape[-1] != ACTION_SIZE:
+        raise ValueError(f"action must have {NUM_JOINTS} or {ACTION_SIZE} entries, got shape {u.shape}")
+    if not cfg.correct_velocity:
+        u = u.at[..., V_PART].set(0.5)
+    return u
+
+
 def a_max(cfg: MDPConfig) -> jnp.ndarray:
-    """(14,) action bound: [0.95 q̇_lim dt/2 (7), 0.95 q̈_lim dt/2 (7)]."""
+    """(14,) action bound: [0.95 q̇_lim dt/2 · a_max_scale_q (7), 0.95 q̈_lim dt/2 (7)]."""
     k = cfg.a_max_factor * cfg.dt / 2.0
-    return _f(np.concatenate([np.asarray(cfg.qd_limit), np.asarray(cfg.qdd_limit)]) * k)
+    return _f(np.concatenate([np.asarray(cfg.qd_limit) * np.asarray(cfg.a_max_scale_q),
+                              np.asarray(cfg.qdd_limit)]) * k)
 
 
 def sanitize(u: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -270,9 +308,9 @@ def sanitize(u: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 
 def scale_action(cfg: MDPConfig, u: jnp.ndarray) -> jnp.ndarray:
-    """Policy output u in [0, 1]^14 -> correction (2u - 1) a_max in [-a_max, a_max].
-    NaN -> zero correction, out-of-range u clipped (see `sanitize` for the NaN flag)."""
-    u, _ = sanitize(u)
+    """Policy output u in [0, 1]^14 (or ^7, see `expand_action`) -> correction (2u - 1) a_max in
+    [-a_max, a_max]. NaN -> zero correction, out-of-range u clipped (`sanitize` flags the NaN)."""
+    u, _ = sanitize(expand_action(cfg, u))
     return (2.0 * u - 1.0) * a_max(cfg)
 
 
@@ -378,7 +416,7 @@ def apply_action(
     """scale -> filter -> correct. Returns (carry, q_f, q̇_f, a_applied, info); a_applied is the
     filtered, rescaled correction (what enters the state's a(t-1)); info is
     `correct_reference`'s plus `nan_action` (scalar bool: u contained NaN)."""
-    u_clean, had_nan = sanitize(u)
+    u_clean, had_nan = sanitize(expand_action(cfg, u))
     x = scale_action(cfg, u_clean)
     y = filter_step(cfg, carry.y, x)
     q_f, qd_f, info = correct_reference(cfg, q_r_next, qd_r_next, y, carry.qf_prev, carry.qdf_prev)
@@ -423,7 +461,8 @@ def scale_point(cfg: MDPConfig, p: jnp.ndarray) -> jnp.ndarray:
 def scale_error(cfg: MDPConfig, dp: jnp.ndarray) -> jnp.ndarray:
     """Δp = [Δq, Δq̇] (14,) -> [Δq/err_q_scale, Δq̇/err_v_scale], clipped to ±obs_clip."""
     dp = _f(dp)
-    s = jnp.concatenate([dp[Q_PART] / _f(cfg.err_q_scale), dp[V_PART] / _f(cfg.err_v_scale)])
+    m = cfg.err_scale_mult
+    s = jnp.concatenate([dp[Q_PART] / (m * _f(cfg.err_q_scale)), dp[V_PART] / (m * _f(cfg.err_v_scale))])
     return jnp.clip(s, -cfg.obs_clip, cfg.obs_clip)
 
 

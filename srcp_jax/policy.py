@@ -52,12 +52,13 @@ def make_policy_step(sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig, determinist
     correction of step t-1 (device array, as returned); first: t == 0 (the history is
     initialised from p_o, no reward); key: the episode's key (the step's sample uses
     fold_in(key, t)). `packed` (158,) float32 holds, per `PACK`: obs = s(t), u the raw action in
-    [0, 1]^14, (q_f, q̇_f) the point to command for t+1, a_applied (the filtered, rescaled
+    [0, 1]^14 (a 7-d policy's u expanded by `mdp.expand_action`: its first 7 entries), (q_f, q̇_f) the point to command for t+1, a_applied (the filtered, rescaled
     correction), the reward of step t-1 -> t (meaningless when first), the fraction of the 14
     dims a limit clip changed, e_q and e_v. Cached per config, so per-episode correctors share
     one compiled function."""
-    if sac_cfg.obs_size != 112 or sac_cfg.action_size != 14:
-        raise ValueError("make_policy_step expects the paper's 112-d state and 14-d action")
+    if sac_cfg.obs_size != 112 or sac_cfg.action_size != mdp.action_dim(mdp_cfg):
+        raise ValueError(f"make_policy_step expects the 112-d state and the MDP's {mdp.action_dim(mdp_cfg)}-d action, "
+                         f"got obs_size={sac_cfg.obs_size}, action_size={sac_cfg.action_size}")
 
     @jax.jit
     def step(actor_params, hist, carry, a_prev, p_o, first, q_ref, qd_ref, length, t, key):
@@ -69,7 +70,7 @@ def make_policy_step(sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig, determinist
         u = sac.act(actor_params, obs, jax.random.fold_in(key, t), deterministic=deterministic, cfg=sac_cfg)
         carry, q_f, qd_f, a_applied, info = mdp.apply_action(mdp_cfg, carry, u, p_r1[:7], p_r1[7:])
         clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
-        packed = jnp.concatenate([obs, u, q_f, qd_f, a_applied, jnp.stack([r, clipped, rm["e_q"], rm["e_v"]])])
+        packed = jnp.concatenate([obs, mdp.expand_action(mdp_cfg, u), q_f, qd_f, a_applied, jnp.stack([r, clipped, rm["e_q"], rm["e_v"]])])
         return hist, carry, a_applied, packed.astype(jnp.float32)
 
     return step

@@ -53,7 +53,11 @@ class LearnedEnv:
     """Static things only: the fitted model, configs and the trajectory bank on device."""
 
     obs_size = mdp.OBS_SIZE
-    action_size = mdp.ACTION_SIZE
+
+    @property
+    def action_size(self) -> int:
+        """The policy's action size for this env's MDP (14, or 7 without velocity corrections)."""
+        return mdp.action_dim(self.mdp_cfg)
 
     def __init__(self, model: cs.CoarseSim, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(), path_tolerance: float = 0.35,

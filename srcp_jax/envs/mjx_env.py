@@ -41,7 +41,8 @@ from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  #
 class RandomizationConfig:
     """Per-episode domain randomisation (multiplicative U(lo, hi) unless noted). Chosen from
     engineering judgement about the [S]/[E] parameters, not from the real robot's hidden
-    distribution; the hand payload is never randomised (the payload test stays unseen)."""
+    distribution. The paper's randomisation never attaches a hand payload (the payload test stays
+    unseen); `payload_kg` and `disturbance_torque` are the disturbance-rich options beyond it."""
 
     enabled: bool = False
     link_mass: tuple = (0.9, 1.1)
@@ -55,6 +56,35 @@ class RandomizationConfig:
     latency_ms: tuple = (0, 8)
     encoder_noise_q: float = 2e-4
     encoder_noise_qd: float = 4e-3
+    # Disturbances beyond the paper (defaults: none, the paper's randomisation).
+    # hand payload U(lo, hi) kg at the payload site, per episode (hi > 0 builds the payload body).
+    payload_kg: tuple = (0.0, 0.0)
+    # constant link-side torque U(-d_j, d_j) N m per joint, per episode (a payload-sized bias).
+    disturbance_torque: tuple = (0.0,) * 7
+
+    def __post_init__(self):
+        for name in ("link_mass", "sea_stiffness", "sea_damping", "rotor_inertia", "motor_viscous", "motor_coulomb",
+                     "s1_spring_stiffness", "s1_spring_ref_shift", "latency_ms", "payload_kg"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 2 or not all(np.isfinite(v)) or v[0] > v[1]:
+                raise ValueError(f"RandomizationConfig.{name} must be a (lo, hi) range with lo <= hi, got {v}")
+            object.__setattr__(self, name, tuple(int(x) for x in v) if name == "latency_ms" else v)
+        if self.payload_kg[0] < 0:
+            raise ValueError(f"RandomizationConfig.payload_kg must be >= 0 kg, got {self.payload_kg}")
+        d = tuple(float(x) for x in self.disturbance_torque)
+        if len(d) != 7 or not all(np.isfinite(d)) or min(d) < 0:
+            raise ValueError(f"RandomizationConfig.disturbance_torque needs 7 finite values >= 0 N m, got {d}")
+        object.__setattr__(self, "disturbance_torque", d)
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d) -> "RandomizationConfig":
+        from srcp_jax.configs import check_fields
+
+        check_fields(cls, d)
+        return cls(**d)
 
 
 @flax.struct.dataclass
@@ -73,6 +103,7 @@ class PhysParams:
     latency: jnp.ndarray  # () int32, inner steps
     noise_q: jnp.ndarray
     noise_qd: jnp.ndarray
+    disturbance: jnp.ndarray  # (7,) constant link-side torque, N m
 
 
 @flax.struct.dataclass
@@ -96,7 +127,11 @@ class MJXEnv:
     """Static things only: models, index arrays, configs, the trajectory bank on device."""
 
     obs_size = mdp.OBS_SIZE
-    action_size = mdp.ACTION_SIZE
+
+    @property
+    def action_size(self) -> int:
+        """The policy's action size for this env's MDP (14, or 7 without velocity corrections)."""
+        return mdp.action_dim(self.mdp_cfg)
 
     def __init__(self, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),
@@ -120,7 +155,13 @@ class MJXEnv:
             raise ValueError(f"ff_batch must be 'map' or 'vmap', got {ff_batch!r}")
         self.ff_batch = ff_batch
         self.path_tolerance, self.limit_margin = path_tolerance, limit_margin
-        self.m_cpu = model_lib.load_model_from_xml(model_lib.build_mjcf(params, construction=construction))
+        # a random hand payload needs the payload body in the model: built at 1 kg, each episode
+        # sets its mass (and inertia in proportion); the nominal parameters hold it at 0 kg
+        self._payload_slot = randomization.enabled and randomization.payload_kg[1] > 0
+        if self._payload_slot and params.payload_mass > 0:
+            raise ValueError("a random hand payload (randomization.payload_kg) needs params.payload_mass = 0")
+        build_params = params.replace(payload_mass=1.0) if self._payload_slot else params
+        self.m_cpu = model_lib.load_model_from_xml(model_lib.build_mjcf(build_params, construction=construction))
         self.idx = model_lib.arm_index(self.m_cpu)
         if self.idx.serial:
             raise ValueError("the MJX env uses the 'rotor' construction (link hinge = encoder)")
@@ -148,9 +189,12 @@ class MJXEnv:
         if self.m_cpu.nu != 7 or sorted(self.idx.actuator) != list(range(7)):
             raise ValueError("the MJX env needs exactly one actuator per arm joint")
         self._ctrl_src = np.argsort(self.idx.actuator)
-        frc = np.full(self.m_cpu.nv, 7)
+        frc = np.full(self.m_cpu.nv, 14)
         frc[self.idx.motor_dof] = np.arange(7)
+        frc[self.idx.link_dof] = 7 + np.arange(7)
         self._frc_src = frc
+        self.payload_body = (mujoco.mj_name2id(self.m_cpu, mujoco.mjtObj.mjOBJ_BODY, "payload")
+                             if self._payload_slot else -1)
         self.s1_jnt = mujoco.mj_name2id(self.m_cpu, mujoco.mjtObj.mjOBJ_JOINT, "left_s1")
         self.arm_bodies = np.array([mujoco.mj_name2id(self.m_cpu, mujoco.mjtObj.mjOBJ_BODY, n)
                                     for n in list(bf.LINK_NAMES) + ["left_hand"]])
@@ -160,28 +204,38 @@ class MJXEnv:
     # ------------------------------------------------------------------ physical parameters
     def nominal_phys(self) -> PhysParams:
         m = self.m_cpu
-        return PhysParams(
+        p = PhysParams(
             body_mass=jnp.asarray(m.body_mass, jnp.float32), body_inertia=jnp.asarray(m.body_inertia, jnp.float32),
             tendon_stiffness=jnp.asarray(m.tendon_stiffness, jnp.float32),
             tendon_damping=jnp.asarray(m.tendon_damping, jnp.float32),
             dof_armature=jnp.asarray(m.dof_armature, jnp.float32), dof_damping=jnp.asarray(m.dof_damping, jnp.float32),
             jnt_stiffness=jnp.asarray(m.jnt_stiffness, jnp.float32), qpos_spring=jnp.asarray(m.qpos_spring, jnp.float32),
             coulomb=jnp.asarray(self.params.motor_coulomb, jnp.float32), latency=jnp.int32(self.latency_steps),
-            noise_q=jnp.float32(0.0), noise_qd=jnp.float32(0.0))
+            noise_q=jnp.float32(0.0), noise_qd=jnp.float32(0.0), disturbance=jnp.zeros((7,), jnp.float32))
+        if self._payload_slot:  # the slot is empty unless an episode draws a payload
+            b = self.payload_body
+            p = p.replace(body_mass=p.body_mass.at[b].set(0.0), body_inertia=p.body_inertia.at[b].set(0.0))
+        return p
 
     def randomize(self, rng: jnp.ndarray) -> PhysParams:
         """Pure (model, rng) -> per-episode physical parameters."""
         p, dr = self.nominal_phys(), self.dr
         if not dr.enabled:
             return p
-        ks = jax.random.split(rng, 10)
+        ks = jax.random.split(rng, 12)
 
         def u(k, r, shape):
             return jax.random.uniform(k, shape, minval=r[0], maxval=r[1])
 
         ms = jnp.ones_like(p.body_mass).at[self.arm_bodies].set(u(ks[0], dr.link_mass, (8,)))
         md = self.motor_dof
-        return p.replace(
+        if self._payload_slot:
+            b, kg = self.payload_body, u(ks[10], dr.payload_kg, ())
+            m1 = jnp.asarray(self.m_cpu.body_inertia[b], jnp.float32)  # inertia of the 1 kg build
+            p = p.replace(body_mass=p.body_mass.at[b].set(kg), body_inertia=p.body_inertia.at[b].set(kg * m1))
+        dist = jnp.asarray(dr.disturbance_torque, jnp.float32) * jax.random.uniform(ks[11], (7,), minval=-1.0,
+                                                                                   maxval=1.0)
+        return p.replace(disturbance=dist,
             body_mass=p.body_mass * ms, body_inertia=p.body_inertia * ms[:, None],
             tendon_stiffness=p.tendon_stiffness.at[self.sea_tendons].multiply(u(ks[1], dr.sea_stiffness, (7,))),
             tendon_damping=p.tendon_damping.at[self.sea_tendons].multiply(u(ks[2], dr.sea_damping, (7,))),
@@ -256,7 +310,7 @@ class MJXEnv:
             tau = ctl.feedback_torque(cfg, f, qi, qdi, q + n, qd, xp=jnp)
             fr = -phys.coulomb * jnp.tanh(d.qvel[self.motor_dof] / self.params.coulomb_vel_eps)
             d = d.replace(ctrl=tau[self._ctrl_src],
-                          qfrc_applied=jnp.concatenate([fr, jnp.zeros((1,), fr.dtype)])[self._frc_src])
+                          qfrc_applied=jnp.concatenate([fr, phys.disturbance, jnp.zeros((1,), fr.dtype)])[self._frc_src])
             return self._physics_step(m, d), None
 
         d, _ = jax.lax.scan(inner, d, (ff, q_i, qd_i, noise))

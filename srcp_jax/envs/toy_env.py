@@ -1,6 +1,6 @@
 """A cheap pure-JAX stand-in for the MJX env: FOR CPU TESTS AND SMOKE RUNS ONLY.
 
-Vmapped MJX is pathologically slow on CPU (shared/reference/platform_notes.md), so the training
+Vmapped MJX is pathologically slow on CPU (docs/platform_notes.md), so the training
 loop's tests and CPU smoke runs use this env. It has the SAME interface as `MJXEnv`
 (`obs_size`, `action_size`, `mdp_cfg`, `num_traj`, `bank_len`, `reset(rng, traj=None)`,
 `step(state, u)`, `step_autoreset(state, u)`, and an `EnvState` with `obs`, `reward`,
@@ -89,7 +89,11 @@ class ToyEnv:
     """Static things only: configs and the trajectory bank on device (see the module docstring)."""
 
     obs_size = mdp.OBS_SIZE
-    action_size = mdp.ACTION_SIZE
+
+    @property
+    def action_size(self) -> int:
+        """The policy's action size for this env's MDP (14, or 7 without velocity corrections)."""
+        return mdp.action_dim(self.mdp_cfg)
 
     def __init__(self, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),

@@ -202,7 +202,7 @@ def run_episode(robot, step_fn, mdp_cfg: mdp.MDPConfig, actor_params, q_ref: np.
                     actor_params = new_params
         if aborted or t == L - 1:
             break
-        u_np, q_f, qd_f = out["u"], out["q_f"].astype(np.float64), out["qd_f"].astype(np.float64)
+        u_np, q_f, qd_f = out["u"][:mdp.action_dim(mdp_cfg)], out["q_f"].astype(np.float64), out["qd_f"].astype(np.float64)
         if not _finite(q_f, qd_f):  # cannot happen after apply_action; never send it anyway
             fallback += 1
             q_f, qd_f = q_ref[t + 1].copy(), qd_ref[t + 1].copy()
@@ -554,7 +554,7 @@ class OnlineTrainer:
                 jax.block_until_ready(fn(st.acting_params, hist, carry, jnp.zeros(14, jnp.float32), p_o, np.bool_(True),
                                          *ref, np.int32(0), jax.random.PRNGKey(0)))
         B = st.sac_cfg.batch_size
-        batch = Transition(obs=jnp.zeros((B, 112)), action_u=jnp.full((B, 14), 0.5), reward=jnp.zeros(B),
+        batch = Transition(obs=jnp.zeros((B, 112)), action_u=jnp.full((B, st.sac_cfg.action_size), 0.5), reward=jnp.zeros(B),
                            next_obs=jnp.zeros((B, 112)), terminal=jnp.zeros(B), truncated=jnp.zeros(B))
         jax.block_until_ready(sac.update(st.agent, batch)[0].step)  # result discarded
         return time.perf_counter() - t0
