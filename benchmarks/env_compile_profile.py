@@ -61,8 +61,8 @@ class MJXPipelineEnv(MJXEnv):
 
 
 class SmoothResetEnv(MJXEnv):
-    """The session-7 reset: the static gravity load by MJX's kinematics + com_pos + rne (the same
-    load as `tree_step.make_gravity_bias`, which the env uses since session 8)."""
+    """The reset before 6d97af1: the static gravity load by MJX's kinematics + com_pos + rne (the
+    same load as `tree_step.make_gravity_bias`, which the env uses since 6d97af1)."""
 
     def __init__(self, *a, **k):
         super().__init__(*a, **k)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The MJX env's GPU throughput measurements in priority order, each under its own timeout so a
-# run cut short still leaves the rows it finished (device tool: carry .whl; writes under $OUT).
-# The timeouts add up to 550 s, inside the device tool's 600 s per command with the install.
+# run cut short still leaves the rows it finished (installs the wheels in .whl/ offline; writes under
+# $OUT). The timeouts add up to 550 s, so the script fits a 600 s limit per command, install included.
 #   SRCP_GIT_COMMIT=<sha> bash benchmarks/gpu_env_suite.sh
 # Then, on the development machine:
 #   python benchmarks/merge_throughput.py --run <name> <files_at>/*.json
@@ -18,7 +18,7 @@ run() {  # run <timeout s> <name> <args...>: the rows as they finish, then the e
     echo "$name rc=${PIPESTATUS[0]}"
 }
 # the env's GPU numerics: parity with the CPU robot (tree step by default), lean/tree vs MuJoCo C
-# (session 11: 11 of these tests took 100 s on an H100, the timeout cut the rest)
+# (at cd956bb 11 of these tests took 100 s on an H100; a 100 s timeout cut the rest)
 timeout -k 10 150 python3 -m pytest -q -rfE -p no:cacheprovider tests/test_mjx_env.py tests/test_tree_step.py \
     tests/test_lean_step.py 2>&1 | tail -6
 echo "pytest rc=${PIPESTATUS[0]}"

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One GPU command for the throughput benchmarks (device tool: carry .whl; writes under $OUT).
+# One GPU command for the throughput benchmarks (installs the wheels in .whl/ offline; writes under $OUT).
 #   bash benchmarks/gpu_suite.sh
 set -uo pipefail
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1

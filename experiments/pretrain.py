@@ -136,7 +136,7 @@ def build_envs(env_info: dict):
                                      run=env_info.get("train_run", 0))
         eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
         dr = _env_cfg(env_info)
-        step = env_info.get("physics_step", "lean")  # checkpoints before session 11: lean, the default then
+        step = env_info.get("physics_step", "lean")  # checkpoints before cd956bb: lean, the default then
         env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr,
                      physics_step=step)
         # evaluation always on the NOMINAL model (randomisation off), whatever the training env does
@@ -389,7 +389,7 @@ def main(argv=None):
     if kind == "mjx" and pcfg.num_seeds > 1 and jax.default_backend() == "cpu":
         print("WARNING: on XLA:CPU (jaxlib 0.10.2, 2 cores) vmapped multi-seed MJX pretraining has deadlocked "
               "(0% CPU, first chunk never returns) at 128 envs in every try; 1 seed per process runs. "
-              "See benchmarks/NOTES.md ('XLA:CPU deadlock').", file=sys.stderr)
+              "See benchmarks/README.md ('XLA:CPU deadlock').", file=sys.stderr)
 
     seeds = trainer.seeds()
     start_steps = 0 if state is None else trainer.env_steps(state)

@@ -1,6 +1,6 @@
 """Baxter left arm: the one source of kinematic, inertial and limit facts.
 
-Every number comes from `shared/reference/baxter_facts.md`; the tag in the comment says how far it
+Every number comes from `docs/baxter_facts.md`; the tag in the comment says how far it
 can be trusted ([P] primary Rethink source, [P-cfg] a config value, [S] secondary, [E] estimate).
 The MJCF builder (`srcp_jax.model`), the pure-JAX kinematics (`srcp_jax.kinematics`) and the
 vendor controller's nominal rigid model are all derived from the arrays below, never from a

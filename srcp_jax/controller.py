@@ -36,7 +36,7 @@ class ControllerConfig:
     """Vendor controller settings. Gains are link-side PD gains per joint (Nm/rad, Nm s/rad).
 
     Defaults were calibrated on *training* trajectories so the baseline's tracking errors match
-    the paper's Table I baseline column (see README, `experiments/calibrate_baseline.py`)."""
+    the paper's Table I baseline column (see docs/design.md, "Calibration of the baseline")."""
 
     kind: str = "id"
     kp: tuple = (70.0, 280.0, 150.0, 220.0, 60.0, 110.0, 80.0)

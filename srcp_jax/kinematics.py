@@ -1,6 +1,6 @@
 """Pure-JAX kinematics of Baxter's left arm: forward kinematics, geometric Jacobian, batched IK.
 
-The chain is the URDF one (shared/reference/baxter_facts.md, section 1):
+The chain is the URDF one (docs/baxter_facts.md, section 1):
 
     base -> left_arm_mount -> s0 -> s1 -> e0 -> e1 -> w0 -> w1 -> w2 -> left_hand
 

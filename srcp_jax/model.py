@@ -46,7 +46,7 @@ def _t(x) -> tuple:
 
 @dataclasses.dataclass(frozen=True)
 class ArmParams:
-    """Physical parameters of the flexible arm. Tags as in baxter_facts.md.
+    """Physical parameters of the flexible arm. Tags as in docs/baxter_facts.md.
 
     Defaults (all per joint S0..W2 unless stated):
       sea_stiffness   [S] RPI model: 843 Nm/rad S0-E1, 250 Nm/rad wrists.

@@ -15,8 +15,8 @@ from pathlib import Path
 def git_commit(root: str | None = None) -> str:
     """HEAD (+ '-dirty'), or the commit named by $SRCP_GIT_COMMIT where one is set (marked as
     such), else 'unknown'. The variable wins over git: a copy of the tree on a device machine may
-    carry stale git metadata (in session 11 the copy's .git was the session's first HEAD, so a
-    later commit's tree read as '<first HEAD>-dirty')."""
+    carry stale git metadata (the H100 rows of cd956bb in benchmarks/results/env_throughput.json: the
+    copy's .git was at c07871a, so cd956bb's tree read as c07871a + '-dirty')."""
     root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     told = os.environ.get("SRCP_GIT_COMMIT")
     if told:

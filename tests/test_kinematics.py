@@ -1,4 +1,4 @@
-"""Forward kinematics against the URDF-derived table in shared/reference/baxter_facts.md, the
+"""Forward kinematics against the URDF-derived table in docs/baxter_facts.md, the
 geometric Jacobian against finite differences, so3_log against scipy, and the IK round trip."""
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from scipy.spatial.transform import Rotation
 from srcp_jax import baxter_facts as bf
 from srcp_jax import kinematics as kin
 
-TUCKED_Q = np.array([-1.0, -2.07, 3.0, 2.55, 0.0, 0.01, 0.0])  # baxter_facts.md section 8
+TUCKED_Q = np.array([-1.0, -2.07, 3.0, 2.55, 0.0, 0.01, 0.0])  # docs/baxter_facts.md section 8
 
-# baxter_facts.md, section 8 (left_hand position, hand +z, gripper tip) and section 1 (axis origins).
+# docs/baxter_facts.md, section 8 (left_hand position, hand +z, gripper tip) and section 1 (axis origins).
 FK_TABLE = [
     (bf.NEUTRAL_Q, (0.634, 0.829, 0.219), (0.078, 0.078, -0.994), (0.646, 0.841, 0.063)),
     (np.zeros(7), (0.798, 0.993, 0.321), (0.707, 0.707, 0.0), (0.909, 1.104, 0.321)),

@@ -18,7 +18,7 @@ from srcp_jax import model as M
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MJCF_DIR = os.path.join(REPO, "baxter_mjcf")
-# left_hand at the neutral pose: forward kinematics of the URDF chain (baxter_facts.md, section 1).
+# left_hand at the neutral pose: forward kinematics of the URDF chain (docs/baxter_facts.md, section 1).
 NEUTRAL_HAND = np.array([0.634, 0.829, 0.219])
 G = 9.81
 

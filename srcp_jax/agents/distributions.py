@@ -12,7 +12,7 @@ Two distributions share one interface (`sample`, `sample_and_log_prob`, `log_pro
 Fast Beta sampling with an implicit-reparameterisation gradient
 ---------------------------------------------------------------
 `jax.random.beta` differentiated through costs ~20x a Gaussian SAC update on CPU
-(shared/reference/platform_notes.md): its gamma gradient iterates a series / continued fraction
+(docs/platform_notes.md): its gamma gradient iterates a series / continued fraction
 until every element converges. Here a Beta sample is x = G1 / (G1 + G2), Gi ~ Gamma(shape_i), with
 
 * forward: Marsaglia & Tsang (2000), exact rejection from a normal proposal, with a FIXED cost and
