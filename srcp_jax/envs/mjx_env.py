@@ -45,22 +45,22 @@ class RandomizationConfig:
     unseen); `payload_kg` and `disturbance_torque` are the disturbance-rich options beyond it."""
 
     enabled: bool = False
-    link_mass: tuple = (0.9, 1.1)
-    sea_stiffness: tuple = (0.8, 1.2)
-    sea_damping: tuple = (0.5, 2.0)
-    rotor_inertia: tuple = (0.7, 1.4)
-    motor_viscous: tuple = (0.5, 2.0)
-    motor_coulomb: tuple = (0.5, 2.0)
-    s1_spring_stiffness: tuple = (0.8, 1.2)
-    s1_spring_ref_shift: tuple = (-0.08, 0.08)
-    latency_ms: tuple = (0, 8)
+    link_mass: tuple[float, ...] = (0.9, 1.1)
+    sea_stiffness: tuple[float, ...] = (0.8, 1.2)
+    sea_damping: tuple[float, ...] = (0.5, 2.0)
+    rotor_inertia: tuple[float, ...] = (0.7, 1.4)
+    motor_viscous: tuple[float, ...] = (0.5, 2.0)
+    motor_coulomb: tuple[float, ...] = (0.5, 2.0)
+    s1_spring_stiffness: tuple[float, ...] = (0.8, 1.2)
+    s1_spring_ref_shift: tuple[float, ...] = (-0.08, 0.08)
+    latency_ms: tuple[int, ...] = (0, 8)
     encoder_noise_q: float = 2e-4
     encoder_noise_qd: float = 4e-3
     # Disturbances beyond the paper (defaults: none, the paper's randomisation).
     # hand payload U(lo, hi) kg at the payload site, per episode (hi > 0 builds the payload body).
-    payload_kg: tuple = (0.0, 0.0)
+    payload_kg: tuple[float, ...] = (0.0, 0.0)
     # constant link-side torque U(-d_j, d_j) N m per joint, per episode (a payload-sized bias).
-    disturbance_torque: tuple = (0.0,) * 7
+    disturbance_torque: tuple[float, ...] = (0.0,) * 7
 
     def __post_init__(self):
         for name in ("link_mass", "sea_stiffness", "sea_damping", "rotor_inertia", "motor_viscous", "motor_coulomb",

@@ -1,0 +1,150 @@
+"""The MDP, agent and env options beyond the paper: defaults are the paper's, each option does what
+its name says on numbers that can be checked by hand, and configs saved before they existed load."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srcp_jax import mdp
+from srcp_jax.agents import sac
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+
+def test_paper_config_keeps_its_hash_and_old_dicts_load():
+    cfg = mdp.MDPConfig()
+    d = cfg.to_dict()
+    assert not set(mdp.OPTION_FIELDS) & set(d)  # the options are not written at their defaults
+    assert cfg.config_hash() == "545530d179dc"  # the paper configuration's hash before the options
+    assert mdp.MDPConfig.from_dict(d) == cfg
+    opt = dataclasses.replace(cfg, correct_velocity=False, err_scale_mult=2.0)
+    assert mdp.MDPConfig.from_dict(opt.to_dict()) == opt
+    assert opt.config_hash() != cfg.config_hash()
+    with pytest.raises(ValueError, match="incompatible"):
+        cfg.check_compatible(opt)
+
+
+def test_position_only_action_is_expanded_with_zero_velocity_correction():
+    cfg = mdp.MDPConfig(correct_velocity=False)
+    assert mdp.action_dim(cfg) == 7 and mdp.action_dim(mdp.MDPConfig()) == 14
+    u = jnp.ones(7)
+    full = mdp.expand_action(cfg, u)
+    np.testing.assert_array_equal(full, np.r_[np.ones(7), np.full(7, 0.5)])
+    a = mdp.scale_action(cfg, u)
+    np.testing.assert_allclose(a[:7], mdp.a_max(cfg)[:7])  # u = 1: the full positive bound
+    np.testing.assert_array_equal(a[7:], 0.0)
+    # a 14-d u given to a position-only MDP has its velocity part ignored
+    np.testing.assert_array_equal(mdp.scale_action(cfg, jnp.ones(14))[7:], 0.0)
+    carry = mdp.carry_init(cfg, jnp.zeros(7), jnp.zeros(7))
+    _, q_f, qd_f, a_applied, _ = mdp.apply_action(cfg, carry, u, jnp.zeros(7), jnp.zeros(7))
+    np.testing.assert_allclose(a_applied[:7], mdp.filter_alpha(cfg) * mdp.a_max(cfg)[:7], rtol=1e-6)
+    np.testing.assert_array_equal(qd_f, 0.0)
+
+
+def test_per_joint_bound_and_error_scale_factors():
+    base = mdp.MDPConfig()
+    cfg = mdp.MDPConfig(a_max_scale_q=(1, 1, 1, 1, 0.25, 0.25, 0.25), err_scale_mult=2.0)
+    np.testing.assert_allclose(mdp.a_max(cfg)[:4], mdp.a_max(base)[:4])
+    np.testing.assert_allclose(mdp.a_max(cfg)[4:7], 0.25 * mdp.a_max(base)[4:7])
+    np.testing.assert_allclose(mdp.a_max(cfg)[7:], mdp.a_max(base)[7:])
+    dp = 0.5 * jnp.concatenate([jnp.asarray(base.err_q_scale), jnp.asarray(base.err_v_scale)])
+    np.testing.assert_allclose(mdp.scale_error(base, dp), 0.5, rtol=1e-6)
+    np.testing.assert_allclose(mdp.scale_error(cfg, dp), 0.25, rtol=1e-6)  # twice the interval: half the value
+    with pytest.raises(ValueError, match="err_scale_mult"):
+        mdp.MDPConfig(err_scale_mult=0.0)
+    with pytest.raises(ValueError, match="a_max_scale_q"):
+        mdp.MDPConfig(a_max_scale_q=(1, 1, 1, 1, 1, 1, -1))
+
+
+def test_policy_step_of_a_position_only_agent():
+    from srcp_jax import policy
+
+    mcfg = mdp.MDPConfig(correct_velocity=False)
+    scfg = sac.SACConfig(action_size=7, beta_param_scale=300.0)
+    agent = sac.create_agent(jax.random.PRNGKey(0), scfg)
+    step = policy.make_policy_step(scfg, mcfg, True)
+    q_ref = jnp.zeros((128, 7))
+    p_o = np.zeros(14, np.float32)
+    hist = mdp.history_init(jnp.asarray(p_o))
+    carry = mdp.carry_init(mcfg, q_ref[0], q_ref[0])
+    _, _, a, packed = step(agent.actor_params, hist, carry, jnp.zeros(14), p_o, np.bool_(True), q_ref, q_ref,
+                           jnp.int32(100), np.int32(0), jax.random.PRNGKey(1))
+    out = policy.unpack(np.asarray(packed))
+    np.testing.assert_array_equal(out["u"][7:], 0.5)
+    np.testing.assert_array_equal(np.asarray(a)[7:], 0.0)
+    with pytest.raises(ValueError, match="7-d action"):
+        policy.make_policy_step(sac.SACConfig(), mcfg, True)
+
+
+def test_randomization_config_checks_and_round_trip():
+    from srcp_jax.envs.mjx_env import RandomizationConfig
+
+    r = RandomizationConfig(enabled=True, payload_kg=(0, 1.5), disturbance_torque=(0.5, 6, 3.5, 4, 1.3, 1.3, 0.2))
+    assert RandomizationConfig.from_dict(r.to_dict()) == r
+    with pytest.raises(ValueError, match="payload_kg"):
+        RandomizationConfig(payload_kg=(1.0, 0.5))
+    with pytest.raises(ValueError, match="disturbance_torque"):
+        RandomizationConfig(disturbance_torque=(1.0,) * 6)
+    with pytest.raises(ValueError, match="unknown RandomizationConfig fields"):
+        RandomizationConfig.from_dict({"payload": 1.0})
+
+
+def test_random_payload_slot_matches_a_fixed_payload_and_disturbance_reaches_link_dofs():
+    """Without stepping the physics: the payload slot at 0.9 kg gives the gravity load of the arm
+    built with a 0.9 kg payload, the nominal parameters hold it at 0 kg, and the disturbance
+    torques land on the link dofs of qfrc_applied."""
+    from srcp_jax import model as model_lib
+    from srcp_jax.envs.mjx_env import MJXEnv, RandomizationConfig
+
+    q = np.zeros((1, 20, 7), np.float32)
+    qd = np.zeros_like(q)
+    L = np.array([20])
+    fixed = MJXEnv(q, qd, L, params=model_lib.ArmParams().replace(payload_mass=0.9))
+    empty = MJXEnv(q, qd, L)
+    dr = RandomizationConfig(enabled=True, payload_kg=(0.9, 0.9), disturbance_torque=(1, 2, 3, 4, 5, 6, 7))
+    slot = MJXEnv(q, qd, L, randomization=dr)
+    q0 = jnp.asarray([0.3, -0.5, 0.2, 1.0, -0.4, 0.8, 0.1])
+
+    def load(env, phys):
+        m = env._model(phys)
+        qpos = jnp.zeros(env.m_cpu.nq).at[env.link_qpos].set(q0).at[env.motor_qpos].set(q0)
+        return np.asarray(env._gravity(m, qpos)[env.link_dof])
+
+    phys = slot.randomize(jax.random.PRNGKey(3))
+    assert float(phys.body_mass[slot.payload_body]) == pytest.approx(0.9)
+    # link masses are randomised too: compare with the same masses on the fixed-payload model
+    arm = slot.arm_bodies
+    fixed_phys = fixed.nominal_phys().replace(body_mass=fixed.nominal_phys().body_mass.at[arm].set(phys.body_mass[arm]),
+                                              body_inertia=fixed.nominal_phys().body_inertia.at[arm].set(
+                                                  phys.body_inertia[arm]))
+    np.testing.assert_allclose(load(slot, phys), load(fixed, fixed_phys), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(load(slot, slot.nominal_phys()), load(empty, empty.nominal_phys()), rtol=1e-4, atol=1e-4)
+    d = np.asarray(phys.disturbance)
+    assert np.all(np.abs(d) <= np.arange(1, 8)) and np.any(d != 0)
+    fr = np.arange(100, 107, dtype=np.float32)
+    qfrc = np.concatenate([fr, d, [0.0]])[slot._frc_src]
+    np.testing.assert_array_equal(qfrc[slot.idx.link_dof], d)
+    np.testing.assert_array_equal(qfrc[slot.idx.motor_dof], fr)
+
+
+def test_pretrain_overrides_reach_every_config():
+    from pretrain import apply_overrides
+
+    from srcp_jax.envs.mjx_env import RandomizationConfig
+    from srcp_jax.training.pretrain import PretrainConfig
+
+    s, p, m, e, applied = apply_overrides(
+        sac.SACConfig(), PretrainConfig(),
+        ["mdp.correct_velocity=false", "env.payload_kg=0,1.5", "sac.beta_param_scale=300", "batch_size=64"],
+        mdp.MDPConfig(), RandomizationConfig())
+    assert (m.correct_velocity, e.payload_kg, s.beta_param_scale, p.batch_size) == (False, (0.0, 1.5), 300.0, 64)
+    assert set(applied) == {"mdp.correct_velocity", "env.payload_kg", "sac.beta_param_scale", "pretrain.batch_size"}
+    with pytest.raises(ValueError, match="valid keys: pretrain"):
+        apply_overrides(sac.SACConfig(), PretrainConfig(), ["foo=1"], mdp.MDPConfig(), RandomizationConfig())
+    with pytest.raises(ValueError, match="PretrainConfig's"):
+        apply_overrides(sac.SACConfig(), PretrainConfig(), ["sac.batch_size=64"], mdp.MDPConfig(), RandomizationConfig())
