@@ -25,15 +25,11 @@ import concurrent.futures as cf
 import json
 import multiprocessing as mp
 import os
-import sys
 import time
 
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "experiments"))
-
 import reproduce_paper as rp  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 

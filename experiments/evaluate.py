@@ -11,12 +11,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from srcp_jax import controller as ctl  # noqa: E402
 from srcp_jax import evaluation as ev  # noqa: E402
@@ -24,8 +21,7 @@ from srcp_jax import provenance  # noqa: E402
 from srcp_jax import real_robot as rr  # noqa: E402
 from srcp_jax import trajectories as tr  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cli_types import non_negative_float, positive_int  # noqa: E402
+from srcp_jax.cli import non_negative_float, positive_int  # noqa: E402
 
 
 

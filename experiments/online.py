@@ -34,14 +34,11 @@ import csv
 import dataclasses
 import json
 import os
-import sys
 import time
 
 _T0 = time.perf_counter()
 
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from srcp_jax import mdp, provenance  # noqa: E402
 from srcp_jax import trajectories as trj  # noqa: E402
@@ -49,8 +46,7 @@ from srcp_jax.agents import sac  # noqa: E402
 from srcp_jax.real_robot import Faults, RealRobot  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cli_types import apply_overrides as cli_apply_overrides  # noqa: E402
+from srcp_jax.cli import apply_overrides as cli_apply_overrides  # noqa: E402
 
 BASELINE_JSON = "results/baseline_error_stats.json"
 

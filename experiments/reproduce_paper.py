@@ -38,8 +38,6 @@ _T0 = time.perf_counter()
 import numpy as np  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-
 from srcp_jax import provenance  # noqa: E402
 
 PRESETS = {
@@ -190,8 +188,7 @@ def method_summary(col: dict, base_sum: float, base_ee: float) -> dict:
 
 def _curves(run_dirs: list[str], key: str, window: int = 10):
     """(x, mean, ci) of a per-episode metric over seeds (moving mean over `window` episodes)."""
-    sys.path.insert(0, os.path.join(ROOT, "experiments"))
-    from online import read_metrics  # noqa: PLC0415
+    from srcp_jax.training.run_log import read_metrics  # noqa: PLC0415
 
     series = []
     for d in run_dirs:

@@ -1,0 +1,112 @@
+"""argparse value types and `--override PREFIX.FIELD=VALUE` parsing shared by every CLI
+(experiments/*.py, benchmarks/*.py); each error names what is wrong."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+
+import numpy as np
+
+
+def _number(s: str, cast):
+    try:
+        return cast(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not {'an integer' if cast is int else 'a number'}: {s!r}") from None
+
+
+def bounded(cast=float, *, low=0.0, strict=False, what="value"):
+    """A parser of finite numbers >= low (> low when strict)."""
+
+    def parse(s: str):
+        v = _number(s, cast)
+        if not np.isfinite(v) or (v <= low if strict else v < low):
+            rel = ">" if strict else ">="
+            raise argparse.ArgumentTypeError(f"{what} must be finite and {rel} {low:g}, got {s}")
+        return v
+
+    return parse
+
+
+non_negative_float = bounded(float, what="payload (kg)")
+positive_float = bounded(float, strict=True, what="value")
+gain_float = bounded(float, what="gain")
+positive_int = bounded(int, low=0, strict=True, what="count")
+non_negative_int = bounded(int, what="count")
+
+
+def field_types(cls) -> dict[str, typing.Any]:
+    """Field name -> resolved type hint of a config dataclass (what `parse_field_value` parses)."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def parse_field_value(raw: str, tp, key: str):
+    """An `--override key=value` string as a value of type hint `tp`: bool, int, float, str,
+    Optional[...] ('none'), tuples (comma-separated). ValueError naming the key otherwise."""
+    s = raw.strip()
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, getattr(types, "UnionType", None)):
+        if s.lower() == "none" and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return parse_field_value(s, inner[0], key)
+    if tp is bool:
+        if s.lower() in ("true", "1", "yes"):
+            return True
+        if s.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError(f"--override {key}={raw}: expected true/false")
+    if tp is int:
+        try:
+            f = float(s)
+        except ValueError:
+            raise ValueError(f"--override {key}={raw}: expected an integer") from None
+        if not f.is_integer():
+            raise ValueError(f"--override {key}={raw}: expected an integer")
+        return int(f)
+    if tp is float:
+        try:
+            return float(s)
+        except ValueError:
+            raise ValueError(f"--override {key}={raw}: expected a number") from None
+    if tp is str:
+        return s
+    if origin is tuple:
+        elem = args[0] if args else float
+        return tuple(parse_field_value(x, elem, key) for x in s.split(",") if x.strip())
+    raise ValueError(f"--override {key}: unsupported field type {tp}")
+
+
+def apply_overrides(pairs, cfgs: dict, refuse: dict | None = None):
+    """`--override PREFIX.FIELD=VALUE` for every CLI. cfgs: prefix -> config dataclass instance
+    (e.g. 'sac', 'pretrain', 'online', 'mdp', 'env'); a key without prefix goes to the first config
+    that has the field. refuse: {'prefix.field': why} for keys a CLI does not take. Returns
+    (updated cfgs, {prefix.field: value}); ValueError naming the key (and the valid keys)."""
+    out, applied = dict(cfgs), {}
+    refuse = refuse or {}
+    for item in pairs:
+        if "=" not in item:
+            raise ValueError(f"--override expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        prefix, _, name = key.rpartition(".")
+        has = lambda p: any(f.name == name for f in dataclasses.fields(out[p]))  # noqa: E731
+        targets = [prefix] if prefix else [p for p in out if has(p)]
+        if not targets or targets[0] not in out or not has(targets[0]):
+            known = "; ".join(f"{p}.{{{','.join(f.name for f in dataclasses.fields(c))}}}" for p, c in out.items())
+            raise ValueError(f"--override: unknown key {key!r}; valid keys: {known}")
+        p = targets[0]
+        if f"{p}.{name}" in refuse:
+            raise ValueError(f"--override {p}.{name}: {refuse[f'{p}.{name}']}")
+        v = parse_field_value(value, field_types(type(out[p]))[name], key)
+        try:
+            out[p] = dataclasses.replace(out[p], **{name: v})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--override {key}={value}: {e}") from None
+        applied[f"{p}.{name}"] = v
+    return out, applied
