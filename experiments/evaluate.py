@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -36,17 +37,61 @@ def load_set(spec: str, n, cache_dir: str):
         raise SystemExit(f"error: cannot load trajectory set {spec}: {e}") from None
 
 
+def _load_step(step: Path, seed_index: int):
+    """(agent, mdp_cfg) of one checkpoint step: an online-loop step (`ep_*`, state.json) or a
+    pretraining step (`step_*`, meta.json); CheckpointError if it is damaged."""
+    from srcp_jax.training import checkpoint as ck
+    from srcp_jax.training import online
+
+    if step.name.startswith("ep_") or (step / "state.json").is_file():
+        with ck.step_as_directory(step) as d:
+            st = online.load_checkpoint(d)
+        return st.agent, st.mdp_cfg
+    r = ck.restore(step)
+    if not 0 <= seed_index < r.meta["num_seeds"]:
+        raise IndexError(f"--policy-seed-index {seed_index}: checkpoint {r.path} has {r.meta['num_seeds']} seed(s)")
+    return r.agent_for_seed(seed_index), r.mdp_cfg
+
+
+def load_policy(path: str, seed_index: int = 0):
+    """(agent, mdp_cfg, step) of a policy checkpoint: a checkpoint directory (its `latest` step,
+    or, if that one is damaged, the newest intact older step: both the online loop and
+    pretraining keep more than one), an online run directory (its ckpt/), or one step directory.
+    Prints the step used and any damaged one skipped; SystemExit with a one-line error if none
+    loads."""
+    from srcp_jax.training import checkpoint as ck
+
+    p = Path(path)
+    one_line = lambda x: " ".join(str(x).split())  # noqa: E731
+    if not p.exists():
+        raise SystemExit(f"evaluate.py: error: --policy {path} does not exist")
+    if not (p / "latest").is_file() and (p / "ckpt").is_dir():
+        p = p / "ckpt"  # an online run directory
+    skipped = []
+    try:
+        if (p / "meta.json").is_file() or (p / "state.json").is_file():  # one step, as asked
+            (agent, mdp_cfg), step = _load_step(p, seed_index), p
+        else:
+            got = ck.load_newest_intact(p, lambda s: _load_step(s, seed_index))
+            (agent, mdp_cfg), step, skipped = got.value, got.step, got.skipped
+    except (ck.CheckpointError, OSError, ValueError, IndexError, KeyError) as e:
+        raise SystemExit(f"evaluate.py: error: cannot load policy checkpoint {path}: {one_line(e)}") from None
+    for s, why in skipped:
+        print(f"--policy: checkpoint {s} is damaged ({one_line(why)}); skipped", flush=True)
+    print(f"--policy: using checkpoint {step}{' (the previous intact one)' if skipped else ''}", flush=True)
+    return agent, mdp_cfg, step
+
+
 def load_corrector(path: str, seed_index: int, inference: str = "mode"):
     """A factory of per-episode ReferenceCorrectors (policy mode) from a pretraining or online
-    checkpoint. The corrector runs the MDP config stored WITH the checkpoint (state scaling,
-    a_max, filter), so a policy never runs with another scaling than it learned with."""
+    checkpoint (see `load_policy`). The corrector runs the MDP config stored WITH the checkpoint
+    (state scaling, a_max, filter), so a policy never runs with another scaling than it learned with."""
     from srcp_jax import policy as policy_lib
 
-    try:
-        agent, mdp_cfg = policy_lib.load_agent_any(path, seed_index)
-    except (OSError, ValueError, RuntimeError, IndexError, KeyError) as e:
-        raise SystemExit(f"error: cannot load policy checkpoint {path}: {e}") from None
-    return lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=inference)
+    agent, mdp_cfg, step = load_policy(path, seed_index)
+    factory = lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=inference)  # noqa: E731
+    factory.step = str(step)
+    return factory
 
 
 def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "baseline") -> None:
@@ -79,34 +124,46 @@ def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "basel
     plt.close(fig)
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The description as written; each option's default after its help (options whose default
+    is None say in their help what the default is)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.nargs == 0:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--controller", choices=ctl.KINDS, default="id")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    ap.add_argument("--controller", choices=ctl.KINDS, default="id", help="the robot's low-level controller")
     ap.add_argument("--trajectories", default="test", help="train | validation | test | path/to/set.npz")
-    ap.add_argument("--n", type=positive_int, default=None, help="use the first N trajectories")
+    ap.add_argument("--n", type=positive_int, default=None, help="use the first N trajectories (default: all)")
     ap.add_argument("--payload", type=non_negative_float, nargs="+", default=[0.0, 0.9], help="kg, one run each")
-    ap.add_argument("--hidden-seed", type=int, default=0)
-    ap.add_argument("--out", default="results/baseline")
-    ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--hidden-seed", type=int, default=0, help="which draw of the robot's hidden parameter mismatch")
+    ap.add_argument("--out", default="results/baseline", help="directory for the JSON and the Fig. 3 plots")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="where generated trajectory sets are cached")
     ap.add_argument("--plot-index", type=int, default=0, help="trajectory to plot (Fig. 3)")
-    ap.add_argument("--json-name", default="baseline_eval.json")
+    ap.add_argument("--json-name", default="baseline_eval.json", help="file name of the JSON in --out")
     ap.add_argument("--policy", default=None,
-                    help="checkpoint directory of a trained agent: evaluate baseline + SRCP (policy mode)")
+                    help="checkpoint directory of a trained agent (or an online run directory): evaluate "
+                         "baseline + SRCP (policy mode); a damaged newest checkpoint falls back to the previous "
+                         "intact one, and the one used is printed (default: the baseline only)")
     ap.add_argument("--policy-seed-index", type=int, default=0, help="which seed of a multi-seed checkpoint")
     ap.add_argument("--inference", choices=("mode", "mean"), default="mode",
                     help="the policy's action at inference: the Beta mode (paper) or its mean (beyond the paper)")
     args = ap.parse_args(argv)
 
+    corrector_factory, label = None, args.controller
+    if args.policy:
+        corrector_factory = load_corrector(args.policy, args.policy_seed_index, args.inference)
+        label = args.controller + "+SRCP" + ("" if args.inference == "mode" else "_mean")
     trajs = load_set(args.trajectories, args.n, args.cache_dir)
     n = trajs.q.shape[0] if args.n is None else min(args.n, trajs.q.shape[0])
     if not 0 <= args.plot_index < n:
         ap.error(f"--plot-index {args.plot_index} outside 0..{n - 1}")
     cfg = ctl.ControllerConfig(kind=args.controller)
-    os.makedirs(args.out, exist_ok=True)
-    corrector_factory, label = None, args.controller
-    if args.policy:
-        corrector_factory = load_corrector(args.policy, args.policy_seed_index, args.inference)
-        label = args.controller + "+SRCP" + ("" if args.inference == "mode" else "_mean")
+    os.makedirs(args.out, exist_ok=True)  # only once the inputs loaded: a failed command leaves no folder
     # with --policy the baseline (same controller, uncorrected reference) runs too, on the same robot
     # and trajectories, so the JSON and the tables hold both side by side
     variants = [(args.controller, None)] + ([(label, corrector_factory)] if args.policy else [])
@@ -130,6 +187,7 @@ def main(argv=None):
             wall = time.time() - t0
             summ.update({"payload_kg": payload, "hidden_seed": args.hidden_seed, "controller": name,
                          "policy_checkpoint": args.policy if factory else None,
+                         "policy_checkpoint_step": factory.step if factory else None,
                          "inference": args.inference if factory else None,
                          "trajectory_set": args.trajectories, "wallclock_s": wall})
             entries.append(summ)

@@ -34,6 +34,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import time
 
 _T0 = time.perf_counter()
@@ -44,6 +45,7 @@ from srcp_jax import mdp, provenance  # noqa: E402
 from srcp_jax import trajectories as trj  # noqa: E402
 from srcp_jax.agents import sac  # noqa: E402
 from srcp_jax.real_robot import Faults, RealRobot  # noqa: E402
+from srcp_jax.training import checkpoint as ckpt_lib  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
 from srcp_jax.cli import apply_overrides as cli_apply_overrides  # noqa: E402
@@ -132,50 +134,154 @@ def read_evals(run_dir) -> list[dict]:
     return [by_ep[k] for k in sorted(by_ep)]
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The description as written; each option's default after its help (flags, lists and options
+    whose default is None say in their help what the default is)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.nargs == 0 or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--init", choices=("random", "checkpoint"), default="random")
-    ap.add_argument("--init-checkpoint", default=None, help="pretraining or online checkpoint directory")
+    ocfg = online.OnlineConfig()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    ap.add_argument("--init", choices=("random", "checkpoint"), default=None,
+                    help="start from a random agent or from --init-checkpoint (default: checkpoint when "
+                         "--init-checkpoint is given, else random)")
+    ap.add_argument("--init-checkpoint", default=None, metavar="DIR",
+                    help="pretraining or online checkpoint directory to start from (implies --init checkpoint)")
     ap.add_argument("--init-seed-index", type=int, default=0, help="which seed of a multi-seed pretraining checkpoint")
     ap.add_argument("--keep-optimizer", action="store_true", help="carry the pretrained Adam states")
     ap.add_argument("--keep-lr-phase", action="store_true", help="continue the pretrained LR phase / update counter")
-    ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=1000,
+                    help="training episodes (one training trajectory each) in total, a resumed run's included")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="run seed: agent initialisation, training-trajectory order, exploration, robot noise")
     ap.add_argument("--robot", choices=("real", "learned", "physics"), default="real",
                     help="real: the CPU real robot; learned: the neural coarse simulator; physics: the "
                          "physics-fitted coarse simulator (both as pretraining robots)")
-    ap.add_argument("--learned-model", default=None, help="--robot learned: coarse-simulator directory")
-    ap.add_argument("--physics-fit", default=None, help="--robot physics: experiments/fit_physics.py output")
-    ap.add_argument("--hidden-seed", type=int, default=0)
-    ap.add_argument("--payload", type=float, default=0.0)
-    ap.add_argument("--faults", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--learned-model", default=None, metavar="DIR",
+                    help="--robot learned: coarse-simulator directory (e.g. models/coarse_sim_h0_p0)")
+    ap.add_argument("--physics-fit", default=None, metavar="DIR",
+                    help="--robot physics: experiments/fit_physics.py output (e.g. models/physics_fit_h0_p0)")
+    ap.add_argument("--hidden-seed", type=int, default=0,
+                    help="--robot real: which draw of the robot's hidden parameter mismatch")
+    ap.add_argument("--payload", type=float, default=0.0, help="--robot real: payload in the hand, kg")
+    ap.add_argument("--faults", action="append", default=[], metavar="KEY=VALUE",
+                    help="--robot real: set a real_robot.Faults field (fault injection), repeatable; "
+                         f"fields: {', '.join(f.name for f in dataclasses.fields(Faults))}")
     ap.add_argument("--no-robot-noise", action="store_true",
                     help="switch the robot's encoder noise off (deterministic runs, e.g. the resume test)")
-    ap.add_argument("--timing", choices=online.TIMINGS, default="fast")
-    ap.add_argument("--eval-every", type=int, default=None)
-    ap.add_argument("--eval-trajectories", type=int, default=None)
-    ap.add_argument("--train-trajectories", type=int, default=1000)
+    ap.add_argument("--timing", choices=online.TIMINGS, default=ocfg.timing,
+                    help="fast: the robot runs as fast as the CPU allows, the agent learns between episodes; "
+                         "realtime: the robot at wall-clock 20 Hz with a concurrent learner thread")
+    ap.add_argument("--eval-every", type=int, default=ocfg.eval_every, metavar="N",
+                    help="evaluate the policy's mode on the validation set every N episodes (0: never)")
+    ap.add_argument("--eval-trajectories", type=int, default=ocfg.eval_trajectories, metavar="N",
+                    help="validation trajectories per evaluation (never the test set)")
+    ap.add_argument("--train-trajectories", type=int, default=1000,
+                    help="size of the training set (standard_set('train')); episodes cycle through it")
     ap.add_argument("--max-train-length", type=int, default=None,
-                    help="use only training trajectories of at most this many points (smoke tests)")
-    ap.add_argument("--train-run", type=int, default=0)
-    ap.add_argument("--cache-dir", default="data/trajectories")
-    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--run-dir", required=True)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--time-limit-s", type=float, default=None)
+                    help="use only training trajectories of at most this many points (smoke tests; default: all)")
+    ap.add_argument("--train-run", type=int, default=0, help="which draw of the training set (standard_set run)")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="where generated trajectory sets are cached")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                    help="set a config field, repeatable: online.FIELD, sac.FIELD or mdp.FIELD (mdp.* only for "
+                         "fresh runs from random init); an unknown key lists the valid ones")
+    ap.add_argument("--run-dir", required=True,
+                    help="output directory: metrics.csv, evals.jsonl, summary.json, episodes/, ckpt/ "
+                         "(created only once the inputs are checked)")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the run in --run-dir from its newest intact checkpoint (a damaged newer one "
+                         "is moved aside as ckpt/damaged-ep_*, and the one used is printed); start fresh if "
+                         "there is none")
+    ap.add_argument("--time-limit-s", type=float, default=None,
+                    help="stop after this many seconds of training in this call (continue with --resume; "
+                         "default: no limit)")
     ap.add_argument("--baseline-sum-error", type=float, default=None,
                     help="baseline mean Σ error (1e-2 rad) for time-to-2x; default: training-set value in " + BASELINE_JSON)
-    ap.add_argument("--no-tqdm", action="store_true")
+    ap.add_argument("--no-tqdm", action="store_true",
+                    help="print a progress line every 10 episodes instead of a tqdm bar")
     return ap
+
+
+def _one_line(msg) -> str:
+    return " ".join(str(msg).split())
+
+
+def fail(msg):
+    """Exit with a one-line error (status 1): for inputs that exist but cannot be used."""
+    raise SystemExit(f"online.py: error: {_one_line(msg)}")
+
+
+def resume_checkpoint(ckpt_dir) -> "online.OnlineState":
+    """The newest intact online checkpoint of `ckpt_dir` (`latest` first, then the older kept
+    one). When `latest` is damaged, the damaged steps are moved aside and `latest` is pointed at
+    the intact one, so the trainer resumes from it. Prints which checkpoint is used; SystemExit
+    with a one-line error when none is intact."""
+
+    def load_step(step):
+        with ckpt_lib.step_as_directory(step) as d:
+            return online.load_checkpoint(d)
+
+    try:
+        got = ckpt_lib.load_newest_intact(ckpt_dir, load_step)
+    except ckpt_lib.CheckpointError as e:
+        fail(f"--resume: {e}")
+    if got.skipped:
+        moved = ckpt_lib.set_latest(ckpt_dir, got.step, [p for p, _ in got.skipped])
+        for p, why in got.skipped:
+            print(f"resume: checkpoint {p} is damaged ({_one_line(why)})", flush=True)
+        print(f"resume: using the previous intact checkpoint {got.step} (episode {got.value.episode}); "
+              f"damaged checkpoint(s) moved to {', '.join(str(m) for m in moved) or '-'}", flush=True)
+    else:
+        print(f"resume: using checkpoint {got.step} (episode {got.value.episode})", flush=True)
+    return got.value
+
+
+def _first_missing(path):
+    """The outermost directory of `path` that does not exist yet (None if it exists)."""
+    path = os.path.abspath(path)
+    if os.path.exists(path):
+        return None
+    while not os.path.exists(os.path.dirname(path)):
+        path = os.path.dirname(path)
+    return path
+
+
+def _remove_if_empty(path) -> None:
+    """Remove directory `path` if it holds no file (only empty directories)."""
+    if path is None or not os.path.isdir(path):
+        return
+    for _, _, files in os.walk(path):
+        if files:
+            return
+    shutil.rmtree(path, ignore_errors=True)
 
 
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
+    created = _first_missing(args.run_dir)
+    try:
+        return _main(ap, args)
+    except BaseException:
+        _remove_if_empty(created)  # a failed command leaves no empty run directory behind
+        raise
+
+
+def _main(ap, args):
     if args.episodes <= 0:
         ap.error(f"--episodes must be positive, got {args.episodes}")
     if not np.isfinite(args.payload) or args.payload < 0:
         ap.error(f"--payload must be a finite mass >= 0 kg, got {args.payload}")
+    if args.init is None:
+        args.init = "checkpoint" if args.init_checkpoint else "random"
+    elif args.init == "random" and args.init_checkpoint:
+        ap.error(f"--init random with --init-checkpoint {args.init_checkpoint}: drop one "
+                 "(--init-checkpoint alone implies --init checkpoint)")
     if args.init == "checkpoint" and not args.init_checkpoint:
         ap.error("--init checkpoint needs --init-checkpoint PATH")
     if args.robot == "learned" and not args.learned_model:
@@ -189,28 +295,17 @@ def main(argv=None):
     except ValueError as e:
         ap.error(str(e))
 
-    ocfg = online.OnlineConfig(episodes=args.episodes, seed=args.seed, timing=args.timing)
-    if args.eval_every is not None:
-        ocfg = dataclasses.replace(ocfg, eval_every=args.eval_every)
-    if args.eval_trajectories is not None:
-        ocfg = dataclasses.replace(ocfg, eval_trajectories=args.eval_trajectories)
     try:
+        ocfg = online.OnlineConfig(episodes=args.episodes, seed=args.seed, timing=args.timing,
+                                   eval_every=args.eval_every, eval_trajectories=args.eval_trajectories)
         cfgs = apply_overrides(args.override, {"online": ocfg, "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()})
     except ValueError as e:
-        ap.error(str(e))
+        ap.error(_one_line(e))
     ocfg, sac_cfg, mdp_cfg = cfgs["online"], cfgs["sac"], cfgs["mdp"]
     if not any(o.split("=", 1)[0].strip() in ("sac.action_size", "action_size") for o in args.override):
         sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))  # 7 without velocity corrections
 
-    os.makedirs(args.run_dir, exist_ok=True)
-    train_set = trj.standard_set("train", n=args.train_trajectories, cache_dir=args.cache_dir, run=args.train_run)
-    eval_set = trj.standard_set("validation", n=max(ocfg.eval_trajectories, 1), cache_dir=args.cache_dir)
-    if args.max_train_length is not None:
-        keep = np.nonzero(np.asarray(train_set.lengths) <= args.max_train_length)[0]
-        if keep.size == 0:
-            ap.error(f"--max-train-length {args.max_train_length}: no training trajectory is that short")
-        train_set = train_set.subset(keep)
-
+    # the robot, the checkpoints and the trajectory sets are checked before the run directory exists
     if args.robot == "real":
         robot = RealRobot(hidden_seed=args.hidden_seed, payload_kg=args.payload, faults=faults, seed=args.seed,
                           noise=not args.no_robot_noise)
@@ -222,32 +317,48 @@ def main(argv=None):
         try:
             fit = pf.load_fit(args.physics_fit)
         except (OSError, ValueError, KeyError) as e:
-            ap.error(f"--physics-fit {args.physics_fit}: {e}")
+            fail(f"--physics-fit {args.physics_fit}: {e}")
         robot = online.SafeSimRobot(pf.PhysicsSim(fit.arm_params, fit.latency_steps))
         robot_info = {"kind": "physics", "fit": args.physics_fit, "latency_steps": int(fit.latency_steps)}
     else:
         from srcp_jax import coarse_sim as cs
 
-        robot = online.LearnedRobot(cs.load(args.learned_model))
+        try:
+            model = cs.load(args.learned_model)
+        except (OSError, ValueError) as e:  # CoarseSimFileError is a ValueError
+            fail(f"--learned-model {args.learned_model}: {e}")
+        robot = online.LearnedRobot(model)
         robot_info = {"kind": "learned", "model": args.learned_model}
 
-    agent, info = None, {"init": args.init}
     resuming = args.resume and os.path.isfile(os.path.join(args.run_dir, "ckpt", "latest"))
+    if resuming:
+        resume_checkpoint(os.path.join(args.run_dir, "ckpt"))
+    agent, info = None, {"init": args.init}
     if not resuming and args.init == "checkpoint":
+        if any(o.startswith("mdp.") for o in args.override):
+            ap.error("mdp.* overrides are not allowed with --init checkpoint: the checkpoint's MDP config is used")
         try:
             agent, ck_mdp, info = online.init_agent("checkpoint", sac_cfg, args.seed, args.init_checkpoint,
                                                     args.init_seed_index, args.keep_optimizer, args.keep_lr_phase)
-        except Exception as e:
-            raise SystemExit(f"error: cannot load --init-checkpoint {args.init_checkpoint}: {e}") from None
-        if any(o.startswith("mdp.") for o in args.override):
-            ap.error("mdp.* overrides are not allowed with --init checkpoint: the checkpoint's MDP config is used")
+        except Exception as e:  # noqa: BLE001 (missing, damaged or foreign directory: one line, no traceback)
+            fail(f"cannot load --init-checkpoint {args.init_checkpoint}: {e}")
         mdp_cfg = ck_mdp
+
+    train_set = trj.standard_set("train", n=args.train_trajectories, cache_dir=args.cache_dir, run=args.train_run)
+    eval_set = trj.standard_set("validation", n=max(ocfg.eval_trajectories, 1), cache_dir=args.cache_dir)
+    if args.max_train_length is not None:
+        keep = np.nonzero(np.asarray(train_set.lengths) <= args.max_train_length)[0]
+        if keep.size == 0:
+            ap.error(f"--max-train-length {args.max_train_length}: no training trajectory is that short")
+        train_set = train_set.subset(keep)
+
+    os.makedirs(args.run_dir, exist_ok=True)
     info.update(robot=robot_info, train_trajectories=args.train_trajectories, train_run=args.train_run)
     try:
         trainer = online.OnlineTrainer(robot, train_set, eval_set, args.run_dir, agent=agent, sac_cfg=sac_cfg,
                                        mdp_cfg=mdp_cfg, ocfg=ocfg, info=info, resume=args.resume)
-    except FileExistsError as e:
-        raise SystemExit(f"error: {e}") from None
+    except (FileExistsError, ValueError, ckpt_lib.CheckpointError) as e:
+        fail(e)
     st = trainer.state
     print(f"online: {args.robot} robot, init {info.get('init')}, {'resumed at episode ' + str(st.episode) if trainer.resumed else 'fresh'}; "
           f"{ocfg.episodes} episodes, utd {ocfg.utd}, batch {st.sac_cfg.batch_size}, lr period {st.sac_cfg.lr_period_updates} "

@@ -27,6 +27,9 @@ Layout of a checkpoint directory (`save(directory, ...)` writes one step into it
   script); with an env it rebuilds the whole `PretrainState` and checks the checkpoint's MDPConfig
   against the env's (`MDPConfig.check_compatible`, raising `MDPMismatchError`). Missing, partial
   or corrupt checkpoints raise `CheckpointError` naming the path.
+* Falling back: `load_newest_intact(directory, load_step)` tries the step `latest` names, then the
+  older ones (pretraining `step_*` or online-loop `ep_*`), and says which it skipped and why;
+  `set_latest` points `latest` at the one a resume continues from, moving damaged steps aside.
 
 `handoff(agent, keep_optimizer=False, keep_lr_phase=False)` prepares a pretrained agent for
 fine-tuning: actor, critics, target critics and alpha are carried; optimiser states and the LR
@@ -571,3 +574,94 @@ def replay_to_host(buf: ReplayBuffer) -> HostReplay:
         host.data[name][...] = np.asarray(getattr(data, name), np.float32)
     host.insert_pos, host.size = int(buf.insert_pos), int(buf.size)
     return host
+
+
+# ------------------------------------------------------------------------------------------------
+# Falling back to an older intact step
+# ------------------------------------------------------------------------------------------------
+
+DAMAGED_PREFIX = "damaged-"  # a step moved aside by `set_latest`: no loader or keep-N cleanup sees it
+
+
+def steps_newest_first(directory: PathLike) -> list[Path]:
+    """The steps of a checkpoint directory, pretraining (`step_*`) or online-loop (`ep_*`): the one
+    `latest` names first (listed even if it is missing, so a loader reports why), then the others
+    newest first."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    steps = sorted((p for p in directory.iterdir()
+                    if p.is_dir() and (p.name.startswith(_STEP_PREFIX) or p.name.startswith("ep_"))),
+                   key=lambda p: p.name, reverse=True)
+    marker = directory / "latest"
+    if marker.is_file():
+        named = directory / marker.read_text().strip()
+        steps = [named] + [p for p in steps if p != named]
+    return steps
+
+
+class Intact(NamedTuple):
+    value: Any  # what load_step returned
+    step: Path  # the step it was loaded from
+    skipped: list  # [(step, why)] of the newer steps that could not be loaded
+
+
+def load_newest_intact(directory: PathLike, load_step) -> Intact:
+    """`load_step(step_path)` on the step `latest` names, then on the older steps, newest first,
+    until one loads; a `CheckpointError` from `load_step` marks a step as damaged (other errors
+    propagate). CheckpointError listing every step's failure when none loads."""
+    skipped = []
+    for step in steps_newest_first(directory):
+        try:
+            return Intact(load_step(step), step, skipped)
+        except CheckpointError as e:
+            skipped.append((step, str(e)))
+    if not skipped:
+        raise CheckpointError(f"no checkpoint in {directory}")
+    raise CheckpointError(f"no intact checkpoint in {directory}: "
+                          + "; ".join(f"{p.name}: {why}" for p, why in skipped))
+
+
+class step_as_directory:
+    """`with step_as_directory(step) as d:` a temporary checkpoint directory whose `latest` names
+    `step` (a symbolic link, nothing copied), for loaders that start from a directory's `latest`
+    (e.g. `srcp_jax.training.online.load_checkpoint`). A CheckpointError raised inside names `step`,
+    not the temporary path."""
+
+    def __init__(self, step: PathLike):
+        self.step = Path(step).absolute()
+
+    def __enter__(self) -> Path:
+        import tempfile  # noqa: PLC0415
+
+        self._tmp = Path(tempfile.mkdtemp(prefix="srcp_ckpt_step_"))
+        (self._tmp / self.step.name).symlink_to(self.step, target_is_directory=True)
+        (self._tmp / "latest").write_text(self.step.name + "\n")
+        return self._tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        shutil.rmtree(self._tmp, ignore_errors=True)
+        if isinstance(exc, CheckpointError):
+            raise CheckpointError(str(exc).replace(str(self._tmp / self.step.name), str(self.step))
+                                  .replace(str(self._tmp), str(self.step.parent))) from None
+        return False
+
+
+def set_latest(directory: PathLike, step: PathLike, damaged=()) -> list[Path]:
+    """Point `directory/latest` at `step` (atomically) after renaming each existing step in
+    `damaged` to `damaged-<name>` (kept for inspection; loaders, `list_steps` and the keep-N
+    cleanups ignore it). Returns the new paths of the moved steps."""
+    directory = Path(directory)
+    moved = []
+    for p in damaged:
+        p = Path(p)
+        if p.exists() and p.parent == directory and Path(step).name != p.name:
+            dest = directory / f"{DAMAGED_PREFIX}{p.name}"
+            if dest.exists():
+                dest = directory / f"{DAMAGED_PREFIX}{p.name}-{uuid.uuid4().hex[:8]}"
+            os.rename(p, dest)
+            moved.append(dest)
+    tmp = directory / f".latest-{uuid.uuid4().hex[:8]}"
+    tmp.write_text(Path(step).name + "\n")
+    os.replace(tmp, directory / "latest")
+    return moved
