@@ -54,19 +54,25 @@ VARIANTS = {
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=rp.HelpFormatter)
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma list; 'default' is always added")
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=3, help="training seeds per variant")
     ap.add_argument("--episodes", type=int, default=300, help="training trajectories per run")
-    ap.add_argument("--robot", choices=("learned", "real"), default="learned")
-    ap.add_argument("--learned-model", default="models/coarse_sim_h0_p0")
+    ap.add_argument("--robot", choices=("learned", "real"), default="learned",
+                    help="the training robot: the neural coarse simulator (fast) or the CPU real robot (slow)")
+    ap.add_argument("--learned-model", default="models/coarse_sim_h0_p0", help="--robot learned: coarse simulator")
     ap.add_argument("--test-n", type=int, default=30, help="test trajectories on the training robot")
     ap.add_argument("--real-test-n", type=int, default=20, help="test trajectories on the real robot (0: skip)")
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--out", default="results/ablations")
-    ap.add_argument("--runs-dir", default="runs/ablations")
-    ap.add_argument("--online-arg", action="append", default=[], help="extra flag for every online.py run")
-    ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--jobs", type=int, default=2, help="parallel processes")
+    ap.add_argument("--out", default=None,
+                    help="summary.json, table.md, ablations.png, eval/ (default: <runs-dir>/results, untracked; "
+                         "the committed results/ablations is written only when named here)")
+    ap.add_argument("--runs-dir", default="runs/ablations",
+                    help="the online runs and their logs; finished runs found here are reused, and said so")
+    ap.add_argument("--online-arg", action="append", default=[], help="extra flag for every online.py run, repeatable")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="where generated trajectory sets are cached")
+    ap.add_argument("--progress-every", type=float, default=30.0,
+                    help="seconds between the progress lines of running runs (episode k/N; 0: off)")
     return ap
 
 
@@ -85,7 +91,8 @@ def main(argv=None):
             ap.error(f"--{k.replace('_', '-')} must be positive")
     if args.robot == "learned" and not os.path.exists(os.path.join(ROOT, args.learned_model, "config.json")):
         ap.error(f"--learned-model {args.learned_model}: no coarse simulator there (experiments/fit_dynamics.py)")
-    out, work = os.path.abspath(args.out), os.path.abspath(args.runs_dir)
+    work = os.path.abspath(args.runs_dir)
+    out = os.path.abspath(args.out or os.path.join(work, "results"))
     os.makedirs(os.path.join(out, "eval"), exist_ok=True)
     os.makedirs(os.path.join(work, "logs"), exist_ok=True)
     learned = os.path.join(ROOT, args.learned_model) if args.robot == "learned" else None
@@ -99,7 +106,7 @@ def main(argv=None):
     base = rp.eval_worker(dict(base_spec, n=args.test_n))
     base_sum = base["sum_error_1e-2rad"]
 
-    jobs = []
+    jobs, reused = [], []
     for v in variants:
         for s in range(args.seeds):
             rd = os.path.join(work, f"{v}_s{s}")
@@ -112,15 +119,25 @@ def main(argv=None):
                 cmd += ["--override", o]
             done = os.path.exists(os.path.join(rd, "summary.json")) and \
                 json.load(open(os.path.join(rd, "summary.json")))["episodes"] >= args.episodes
-            if not done:
-                jobs.append((v, s, cmd, os.path.join(work, "logs", f"{v}_s{s}.log")))
-    print(f"[{time.perf_counter() - t0:5.0f} s] baseline Σ on the training robot {base_sum:.2f}; "
-          f"{len(jobs)} runs of {args.episodes} episodes, {args.jobs} in parallel", flush=True)
+            if done:
+                reused.append(f"{v}_s{s}")
+            else:
+                jobs.append((v, s, rd, cmd, os.path.join(work, "logs", f"{v}_s{s}.log")))
+
+    def say(msg):
+        print(f"[{time.perf_counter() - t0:5.0f} s] {msg}", flush=True)
+
+    say(f"baseline Σ on the training robot {base_sum:.2f}; {len(jobs)} runs of {args.episodes} episodes, "
+        f"{args.jobs} in parallel, logs in {os.path.join(work, 'logs')}"
+        + (f"; reusing {len(reused)} finished runs in {work}: {', '.join(reused)}" if reused else ""))
+    progress = rp.RunProgress(say, args.progress_every)
     with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futs = {pool.submit(rp._run, cmd, log, f"{v} seed {s}"): (v, s) for v, s, cmd, log in jobs}
+        futs = {pool.submit(progress.run, f"{v}_s{s}", rd, args.episodes, cmd, log, f"{v} seed {s}"): (v, s)
+                for v, s, rd, cmd, log in jobs}
         for f in cf.as_completed(futs):
             v, s = futs[f]
-            print(f"[{time.perf_counter() - t0:5.0f} s] {v} seed {s}: {f.result():.0f} s", flush=True)
+            say(f"{v} seed {s}: {f.result():.0f} s")
+    progress.close()
 
     specs = []
     for v in variants:
@@ -140,6 +157,9 @@ def main(argv=None):
         return os.path.exists(p) and strip(json.load(open(p)).get("spec", {})) == strip(sp)
 
     todo = [sp for sp in specs if not fresh(sp)]
+    if len(todo) < len(specs):
+        say(f"reusing {len(specs) - len(todo)} of {len(specs)} evaluations in {os.path.join(out, 'eval')} "
+            "(same spec and checkpoint)")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
         for sp, res in zip(todo, pool.map(rp.eval_worker, todo)):
             provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
@@ -196,7 +216,8 @@ def main(argv=None):
         ax[0].axhline(base_sum, color="k", ls="--", label="baseline")
         ax[0].axhline(base_sum / 2, color="gray", ls=":", label="baseline / 2")
         ax[0].set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
-        ax[0].set_ylabel("Σ joint error, 1e-2 rad (test, mode)")
+        ax[0].set_ylabel("Σ joint error [1e-2 rad]")
+        ax[0].set_title(f"test set ({args.test_n} trajectories), policy mode; bars: 95% CI over seeds", fontsize=9)
         ax[0].legend(fontsize=7)
         colors = plt.cm.tab20(np.linspace(0, 1, max(len(names), 2)))
         for k, v in enumerate(names):
@@ -206,7 +227,8 @@ def main(argv=None):
                            ls="-" if k % 2 == 0 else "--")
         ax[1].axhline(base_sum, color="k", ls="--")
         ax[1].set_xlabel("training trajectories")
-        ax[1].set_ylabel("Σ joint error (sampled, moving mean 10)")
+        ax[1].set_ylabel("Σ joint error [1e-2 rad]")
+        ax[1].set_title("training curves: sampled actions, trailing moving mean over 10 episodes", fontsize=9)
         ax[1].legend(fontsize=6, ncol=2)
         fig.tight_layout()
         fig.savefig(os.path.join(out, "ablations.png"), dpi=110)

@@ -3,8 +3,14 @@
     python experiments/reproduce_paper.py --preset quick            # ~15 min on a 2-core CPU, 1 seed
     python experiments/reproduce_paper.py --preset full --jobs 9    # 3 seeds x 3 methods x 1000 trajectories
 
-Pipeline (each step is an existing experiment script, run as a subprocess; steps whose outputs
-already exist in --out are reused, so a killed reproduction is resumed by running it again):
+Everything goes to runs/reproduction_<preset>/ (git-ignored): online runs, recorded data, models and
+logs there (--runs-dir), tables, JSON and figures in its results/ (--out; `--out
+results/reproduction_quick` rewrites the committed results). A step whose outputs already exist
+there is reused, and said so: printed, listed in summary.json's "reused", and timed in
+timings.json by the invocation that computed it, so a killed reproduction resumes when run again.
+While online runs train, a line per run every --progress-every s gives its episode count.
+
+Pipeline (each step is an existing experiment script, run as a subprocess):
   1. informed initialisation (method 'informed'): record real-robot data under the baseline with
      random bounded corrections (record_dynamics_data.py), fit the neural coarse simulator
      (fit_dynamics.py), pretrain in it with the paper's protocol (online.py --robot learned: one
@@ -31,6 +37,7 @@ import multiprocessing as mp
 import os
 import subprocess
 import sys
+import threading
 import time
 
 _T0 = time.perf_counter()
@@ -53,17 +60,111 @@ LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+
 MEAN_LABEL = " (Beta mean; beyond the paper)"  # suffix of the --mean-inference columns
 
 
-def _run(cmd, log_path, desc):
-    """Run one pipeline step as a subprocess (output to log_path); raise with the log's tail on failure."""
+def _run(cmd, log_path, desc, env=None):
+    """Run one pipeline step as a subprocess (output to log_path); raise with the log's tail on
+    failure. env: extra environment variables (e.g. SRCP_GIT_COMMIT)."""
     t0 = time.perf_counter()
     with open(log_path, "w") as fh:
         rc = subprocess.run([sys.executable] + cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONPATH=ROOT)).returncode
+                            env=dict(os.environ, PYTHONPATH=ROOT, **(env or {}))).returncode
     if rc != 0:
         with open(log_path) as fh:
             tail = fh.read()[-3000:]
         raise RuntimeError(f"{desc} failed (exit {rc}); log {log_path}:\n{tail}")
     return time.perf_counter() - t0
+
+
+def episodes_done(run_dir) -> int:
+    """Training episodes an online run has finished (rows of its metrics.csv, one per episode)."""
+    from srcp_jax.training.run_log import read_metrics  # noqa: PLC0415
+
+    try:
+        return len(read_metrics(run_dir))
+    except (OSError, ValueError, KeyError):  # a row being written right now
+        return 0
+
+
+class RunProgress:
+    """Live progress of the online runs a stage has in flight: every `every` seconds one line per
+    running run, e.g. 'random_s0: episode 37/400 (95 s; log runs/.../online_random_s0.log)', read
+    from the run's metrics.csv. `say` prints a line; every <= 0 switches the lines off."""
+
+    def __init__(self, say, every: float = 30.0):
+        self.say, self.every = say, float(every)
+        self.active: dict = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = None
+
+    def lines(self) -> list[str]:
+        with self._lock:
+            active = sorted(self.active.items())
+        return [f"{name}: episode {episodes_done(rd)}/{total} ({time.perf_counter() - t0:.0f} s; log {log})"
+                for name, (rd, total, log, t0) in active]
+
+    def _loop(self):
+        while not self._stop.wait(self.every):
+            for line in self.lines():
+                self.say(line)
+
+    def run(self, name, run_dir, total, cmd, log_path, desc, env=None) -> float:
+        """`_run(cmd, log_path, desc, env)`, reporting `run_dir`'s episodes while it runs."""
+        with self._lock:
+            self.active[name] = (run_dir, total, log_path, time.perf_counter())
+            if self._thread is None and self.every > 0:
+                self._thread = threading.Thread(target=self._loop, name="reproduce-progress", daemon=True)
+                self._thread.start()
+        try:
+            return _run(cmd, log_path, desc, env)
+        finally:
+            with self._lock:
+                self.active.pop(name, None)
+
+    def close(self):
+        self._stop.set()
+
+
+class Ledger:
+    """`<out>/timings.json`: how long each pipeline step took when it was computed, and what each
+    invocation of the pipeline computed and reused. A rerun that reuses a step keeps the step's
+    original time; `wallclock_total_s` sums the invocations that computed something."""
+
+    def __init__(self, out: str):
+        self.path = os.path.join(out, "timings.json")
+        try:
+            with open(self.path) as fh:
+                old = json.load(fh)
+        except (OSError, ValueError):
+            old = {}
+        self.steps = dict(old.get("steps_s", {}))
+        self.invocations = list(old.get("invocations", []))
+        self.this = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "wall_s": 0.0, "ran": [], "reused": []}
+        self.invocations.append(self.this)
+        self._lock = threading.Lock()
+
+    def ran(self, step: str, seconds: float) -> None:
+        with self._lock:
+            self.steps[step] = float(seconds)
+            self.this["ran"].append(step)
+        self.save()
+
+    def reused(self, step: str, seconds=None) -> None:
+        """`seconds`: the step's time from another record (e.g. an online run's summary.json), used
+        only when this ledger has none; None and no record: the time is unknown (null)."""
+        with self._lock:
+            if step not in self.steps:
+                self.steps[step] = None if seconds is None else float(seconds)
+            self.this["reused"].append(step)
+        self.save()
+
+    def total_s(self) -> float:
+        return float(sum(i["wall_s"] for i in self.invocations if i["ran"]))
+
+    def save(self) -> None:
+        with self._lock:
+            self.this["wall_s"] = time.perf_counter() - _T0
+            provenance.write_json(self.path, {"steps_s": self.steps, "invocations": self.invocations,
+                                              "wallclock_total_s": self.total_s()})
 
 
 # ------------------------------------------------------------------------------------------------
@@ -209,74 +310,122 @@ def _curves(run_dirs: list[str], key: str, window: int = 10):
     return np.arange(1, n + 1), mean, ci
 
 
-def plot_fig4(out, runs: dict, ii_runs: list, baseline: dict):
+# One colour per controller in every panel of Fig. 3 and Fig. 4 (matplotlib's tab10 hues, each used
+# once); the reference is black. A label without an entry gets the next unused spare colour.
+COLORS = {"reference": "black", "baseline": "tab:red", LABELS["random"]: "tab:blue",
+          LABELS["informed"]: "tab:green", LABELS["mjx"]: "tab:purple"}
+_SPARE_COLORS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+SMOOTH_WINDOW = 10  # episodes of Fig. 4's trailing moving mean
+II_LABEL = LABELS["informed"] + ": pretraining in the learned sim"
+
+
+def color_of(label: str, assigned: dict) -> str:
+    """The colour of a controller label: COLORS (a label with the Beta-mean suffix or the informed
+    init's pretraining shares its method's), else a spare colour kept in `assigned`."""
+    base = label.replace(MEAN_LABEL, "").replace(": pretraining in the learned sim", "")
+    if base in COLORS:
+        return COLORS[base]
+    if label not in assigned:
+        used = set(COLORS.values()) | set(assigned.values())
+        assigned[label] = next((c for c in _SPARE_COLORS if c not in used), "tab:gray")
+    return assigned[label]
+
+
+def figure_fig4(runs: dict, ii_runs: list, baseline: dict, window: int = SMOOTH_WINDOW):
+    """(figure, curves) of Fig. 4: learning curves over training trajectories, each the mean over
+    seeds of a trailing `window`-episode moving mean, with a 95% CI band across seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    panels = [("reward_mean", "reward (learned sim)", ii_runs and {"informed-init (learned sim)": ii_runs}),
-              ("reward_mean", "reward (real robot)", runs),
-              ("sum_error_1e-2rad", "Σ joint pos. error, 1e-2 rad (real)", runs),
-              ("vel_error_sum", "Σ joint vel. error, rad/s (real)", runs)]
-    data = {}
-    for ax, (key, title, groups) in zip(axes, panels):
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
+    panels = [("reward_mean", "reward (learned sim)", "mean reward per step (unitless)",
+               ii_runs and {II_LABEL: ii_runs}),
+              ("reward_mean", "reward (real robot)", "mean reward per step (unitless)", runs),
+              ("sum_error_1e-2rad", "Σ joint pos. error (real)", "Σ joint position error [1e-2 rad]", runs),
+              ("vel_error_sum", "Σ joint vel. error (real)", "Σ joint velocity error [rad/s]", runs)]
+    data, assigned = {}, {}
+    for ax, (key, title, ylabel, groups) in zip(axes, panels):
         for name, dirs in (groups or {}).items():
-            c = _curves(dirs, key)
+            c = _curves(dirs, key, window)
             if c is None:
                 continue
             x, m, ci = c
-            ax.plot(x, m, label=name)
-            ax.fill_between(x, m - ci, m + ci, alpha=0.25)
+            col = color_of(name, assigned)
+            ax.plot(x, m, label=name, color=col)
+            ax.fill_between(x, m - ci, m + ci, alpha=0.25, color=col, lw=0)
             data.setdefault(title, {})[name] = {"x": x.tolist(), "mean": m.tolist(), "ci95": ci.tolist()}
         if key == "sum_error_1e-2rad" and baseline.get("sum"):
-            ax.axhline(baseline["sum"], color="k", ls="--", label="baseline")
+            ax.axhline(baseline["sum"], color=COLORS["baseline"], ls="--", label="baseline")
             ax.axhline(baseline["sum"] / 2, color="gray", ls=":", label="baseline / 2")
         if key == "vel_error_sum" and baseline.get("vel"):
-            ax.axhline(baseline["vel"], color="k", ls="--", label="baseline")
-        ax.set_title(title, fontsize=9)
+            ax.axhline(baseline["vel"], color=COLORS["baseline"], ls="--", label="baseline")
+        if not ax.lines:
+            ax.text(0.5, 0.5, "no run for this panel", ha="center", va="center", transform=ax.transAxes, color="gray")
+        ax.set_title(f"{title}, moving mean of {window}", fontsize=9)
         ax.set_xlabel("training trajectories")
-        ax.legend(fontsize=7)
+        ax.set_ylabel(ylabel)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"Fig. 4: learning curves, each a trailing moving mean over {window} training episodes "
+                 "(mean over seeds; band: 95% CI across seeds, none with one seed)", fontsize=10)
     fig.tight_layout()
+    return fig, data
+
+
+def plot_fig4(out, runs: dict, ii_runs: list, baseline: dict):
+    import matplotlib.pyplot as plt
+
+    fig, data = figure_fig4(runs, ii_runs, baseline)
     fig.savefig(os.path.join(out, "fig4_learning_curves.png"), dpi=110)
     plt.close(fig)
     return data
 
 
-def plot_fig3(out, logs: dict, name="fig3_tracking.png"):
+def figure_fig3(logs: dict):
+    """Fig. 3 of one test trajectory: joint S0 (observed, and each policy's corrected reference,
+    dashed, in the policy's colour), the end-effector path and the end-effector error. `logs`:
+    label -> plot log ('baseline' first)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     base = logs["baseline"]
     qr = np.asarray(base["q_ref"])
     t = np.arange(qr.shape[0]) * 0.05
-    axes[0].plot(t, qr[:, 0], "k", label="reference")
+    assigned = {}
+    axes[0].plot(t, qr[:, 0], color=COLORS["reference"], label="reference")
     for lab, lg in logs.items():
         q = np.asarray(lg["q_obs"])
-        axes[0].plot(t[: q.shape[0]], q[:, 0], label=lab)
+        axes[0].plot(t[: q.shape[0]], q[:, 0], color=color_of(lab, assigned), label=lab)
         if lab != "baseline":
-            axes[0].plot(t, np.asarray(lg["q_cmd"])[:, 0], "--", label=f"{lab} corrected ref.")
-    axes[0].set_title("joint S0 (rad)")
-    axes[0].set_xlabel("s")
+            axes[0].plot(t, np.asarray(lg["q_cmd"])[:, 0], "--", lw=1, color=color_of(lab, assigned),
+                         label=f"{lab}: corrected reference")
+    axes[0].set(title="joint S0", xlabel="t [s]", ylabel="joint S0 position [rad]")
     axes[0].legend(fontsize=7)
     er = np.asarray(base["ee_ref"])
-    axes[1].plot(er[:, 0], er[:, 1], "k", label="reference")
+    axes[1].plot(er[:, 0], er[:, 1], color=COLORS["reference"], label="reference")
     for lab, lg in logs.items():
         eo = np.asarray(lg["ee_obs"])
-        axes[1].plot(eo[:, 0], eo[:, 1], label=lab)
+        axes[1].plot(eo[:, 0], eo[:, 1], color=color_of(lab, assigned), label=lab)
         n = min(eo.shape[0], er.shape[0])
-        axes[2].plot(t[:n], np.linalg.norm(eo[:n] - er[:n], axis=1) * 100, label=lab)
-    axes[1].set_title("EE path (x-y, m)")
+        axes[2].plot(t[:n], np.linalg.norm(eo[:n] - er[:n], axis=1) * 100, color=color_of(lab, assigned), label=lab)
+    axes[1].set(title="end-effector path (top view)", xlabel="x [m]", ylabel="y [m]")
     axes[1].axis("equal")
     axes[1].legend(fontsize=7)
-    axes[2].set_title("EE error (cm)")
-    axes[2].set_xlabel("s")
+    axes[2].set(title="end-effector error", xlabel="t [s]", ylabel="EE position error [cm]")
     axes[2].legend(fontsize=7)
     fig.tight_layout()
+    return fig
+
+
+def plot_fig3(out, logs: dict, name="fig3_tracking.png"):
+    import matplotlib.pyplot as plt
+
+    fig = figure_fig3(logs)
     fig.savefig(os.path.join(out, name), dpi=110)
     plt.close(fig)
 
@@ -286,36 +435,79 @@ def plot_fig3(out, logs: dict, name="fig3_tracking.png"):
 # ------------------------------------------------------------------------------------------------
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The description as written; each option's default after its help (flags, lists and options
+    whose default is None say in their help what the default is)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.nargs == 0 or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _preset_default(key: str) -> str:
+    return "default: the preset's, " + ", ".join(f"{name} {p[key]}" for name, p in PRESETS.items())
+
+
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", choices=tuple(PRESETS), default="quick")
-    ap.add_argument("--out", default=None, help="tables, JSON, figures (default results/reproduction_<preset>)")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    ap.add_argument("--preset", choices=tuple(PRESETS), default="quick", help="quick: ~15 min on 2 CPU cores; "
+                    "full: the paper's protocol")
+    ap.add_argument("--out", default=None,
+                    help="tables, JSON, figures, timings.json (default: <runs-dir>/results, untracked; the "
+                         "committed results/reproduction_<preset> is written only when named here)")
     ap.add_argument("--runs-dir", default=None,
-                    help="online runs, recorded data, models, logs (large; default runs/reproduction_<preset>)")
-    ap.add_argument("--seeds", type=int, default=None)
-    ap.add_argument("--episodes", type=int, default=None, help="training trajectories on the real robot per run")
-    ap.add_argument("--methods", default=None, help="comma list of random, informed, mjx")
-    ap.add_argument("--test-n", type=int, default=None)
-    ap.add_argument("--record-n", type=int, default=None, help="real trajectories recorded for the coarse simulator")
-    ap.add_argument("--fit-epochs", type=int, default=None)
-    ap.add_argument("--ii-episodes", type=int, default=None, help="learned-simulator episodes (informed init)")
-    ap.add_argument("--eval-every", type=int, default=None)
-    ap.add_argument("--eval-trajectories", type=int, default=None)
-    ap.add_argument("--jobs", type=int, default=None, help="parallel processes")
-    ap.add_argument("--hidden-seed", type=int, default=0)
+                    help="online runs, recorded data, models, logs (large; default: runs/reproduction_<preset>, "
+                         "git-ignored). Finished steps found here and in --out are reused, and said so")
+    ap.add_argument("--seeds", type=int, default=None, help="online seeds per method (" + _preset_default("seeds") + ")")
+    ap.add_argument("--episodes", type=int, default=None,
+                    help="training trajectories on the real robot per run (" + _preset_default("episodes") + ")")
+    ap.add_argument("--methods", default=None,
+                    help="comma list of random, informed, mjx (" + _preset_default("methods") + ")")
+    ap.add_argument("--test-n", type=int, default=None, help="test trajectories (" + _preset_default("test_n") + ")")
+    ap.add_argument("--record-n", type=int, default=None,
+                    help="real trajectories recorded for the coarse simulator (" + _preset_default("record_n") + ")")
+    ap.add_argument("--fit-epochs", type=int, default=None,
+                    help="coarse-simulator fit epochs (" + _preset_default("fit_epochs") + ")")
+    ap.add_argument("--ii-episodes", type=int, default=None,
+                    help="learned-simulator episodes of the informed init (" + _preset_default("ii_episodes") + ")")
+    ap.add_argument("--eval-every", type=int, default=None,
+                    help="validation evaluation every N episodes of each online run (" + _preset_default("eval_every") + ")")
+    ap.add_argument("--eval-trajectories", type=int, default=None,
+                    help="validation trajectories per evaluation (" + _preset_default("eval_trajectories") + ")")
+    ap.add_argument("--jobs", type=int, default=None, help="parallel processes (" + _preset_default("jobs") + ")")
+    ap.add_argument("--hidden-seed", type=int, default=0, help="the real robot's hidden parameter draw")
     ap.add_argument("--extra-hidden-seed", type=int, default=None,
-                    help="also evaluate the final policies on this other hidden seed (generalisation; default 1, -1: off)")
+                    help="also evaluate the final policies on this other hidden seed (generalisation; -1: off; "
+                         + _preset_default("extra_hidden_seed") + ")")
     ap.add_argument("--coarse-sim", default=None, help="reuse a fitted coarse simulator (skip recording + fit)")
     ap.add_argument("--informed-checkpoint", default=None, help="reuse an informed-init checkpoint")
-    ap.add_argument("--mjx-checkpoint", default=None, help="MJX-pretrained checkpoint (method 'mjx')")
-    ap.add_argument("--ilc-json", default="results/baseline_ilc/ilc_eval.json")
-    ap.add_argument("--online-arg", action="append", default=[], help="extra flag for every online.py run")
-    ap.add_argument("--cache-dir", default="data/trajectories")
+    ap.add_argument("--mjx-checkpoint", default=None, help="MJX-pretrained checkpoint (method 'mjx'; default: none, "
+                                                           "the method is skipped)")
+    ap.add_argument("--ilc-json", default="results/baseline_ilc/ilc_eval.json",
+                    help="ILC baseline results (experiments/ilc_baseline.py) for the tables' ILC column")
+    ap.add_argument("--online-arg", action="append", default=[], help="extra flag for every online.py run, repeatable")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="where generated trajectory sets are cached")
     ap.add_argument("--mean-inference", action="store_true",
                     help="also evaluate every policy with the Beta MEAN as its action (beyond the paper; the "
                          "tables' main columns stay the mode), at the default hidden seed")
-    ap.add_argument("--no-tqdm", action="store_true")
+    ap.add_argument("--progress-every", type=float, default=30.0,
+                    help="seconds between the progress lines of running online runs (episode k/N; 0: off)")
+    ap.add_argument("--no-tqdm", action="store_true", help="no tqdm stage bar")
     return ap
+
+
+def payload_heading(p: float, hs: int, test_n: int, seeds: int, ilc: dict | None = None) -> str:
+    """The markdown heading of one payload's tables; the ILC column, taken from another results
+    file, is labelled with its own trajectory count."""
+    extra = ""
+    if ilc is not None:
+        extra = f"; ILC column: {ilc.get('n_trajectories', '?')} test trajectories, from {ilc.get('source', '?')}"
+    return (f"### Payload {p:g} kg (hidden seed {hs}, {test_n} test trajectories, {seeds} seed(s){extra})")
+
+
+def ilc_label(entry: dict) -> str:
+    return f"ILC (privileged: practises on the test trajectory; {entry.get('n_trajectories', '?')} test trajectories)"
 
 
 def main(argv=None):
@@ -351,12 +543,17 @@ def main(argv=None):
     for k in ("seeds", "episodes", "test_n", "record_n", "fit_epochs", "ii_episodes", "jobs", "eval_trajectories"):
         if int(cfg[k]) <= 0:
             ap.error(f"--{k.replace('_', '-')} must be positive, got {cfg[k]}")
-    out = os.path.abspath(args.out or os.path.join(ROOT, "results", f"reproduction_{args.preset}"))
+    # The commit of the tree as this command found it: the pipeline's own writes (e.g. into a tracked
+    # --out) must not stamp its outputs, or those of the steps it starts, '-dirty'.
+    commit = provenance.git_commit()
+    child_env = {} if os.environ.get("SRCP_GIT_COMMIT") or commit == "unknown" else {"SRCP_GIT_COMMIT": commit}
     work = os.path.abspath(args.runs_dir or os.path.join(ROOT, "runs", f"reproduction_{args.preset}"))
+    out = os.path.abspath(args.out or os.path.join(work, "results"))
     os.makedirs(os.path.join(out, "eval"), exist_ok=True)
     for d in ("logs", "runs"):
         os.makedirs(os.path.join(work, d), exist_ok=True)
-    timings = {}
+    ledger = Ledger(out)
+    reused_msgs = []
     bar = None
     if not args.no_tqdm:
         try:
@@ -367,7 +564,22 @@ def main(argv=None):
             pass
 
     def stage(msg):
-        (bar.write if bar else print)(f"[{time.perf_counter() - _T0:6.0f} s] {msg}")
+        (bar.write if bar else print)(f"[{time.perf_counter() - _T0:6.0f} s] {msg}", **({} if bar else {"flush": True}))
+
+    def reuse(step, what, seconds=None):
+        ledger.reused(step, seconds)
+        reused_msgs.append(what)
+        stage(f"reusing {what}")
+
+    stage(f"results to {out}, runs to {work} (steps finished there by an earlier invocation are reused)")
+    progress = RunProgress(stage, args.progress_every)
+
+    def _run_summary(rd):
+        try:
+            with open(os.path.join(rd, "summary.json")) as fh:
+                return json.load(fh)
+        except (OSError, ValueError):
+            return None
 
     # ---- 1. informed initialisation ---------------------------------------------------------------
     ii_ckpts, ii_runs = {}, []
@@ -378,16 +590,20 @@ def main(argv=None):
             model = os.path.join(work, "models", "coarse_sim")
             if not os.path.exists(data):
                 stage(f"recording {cfg['record_n']} real-robot trajectories for the coarse simulator")
-                timings["record_s"] = _run(["experiments/record_dynamics_data.py", "--n", str(cfg["record_n"]),
-                                            "--hidden-seed", str(args.hidden_seed), "--out", data,
-                                            "--cache-dir", args.cache_dir],
-                                           os.path.join(work, "logs", "record.log"), "recording")
+                ledger.ran("record_s", _run(["experiments/record_dynamics_data.py", "--n", str(cfg["record_n"]),
+                                             "--hidden-seed", str(args.hidden_seed), "--out", data,
+                                             "--cache-dir", args.cache_dir],
+                                            os.path.join(work, "logs", "record.log"), "recording", child_env))
+            else:
+                reuse("record_s", f"the recorded real-robot data {data}")
             if not os.path.exists(os.path.join(model, "config.json")):
                 stage("fitting the neural coarse simulator")
-                timings["fit_s"] = _run(["experiments/fit_dynamics.py", "--data", data, "--model-out", model,
-                                         "--out", os.path.join(out, "coarse_sim_neural.json"),
-                                         "--max-epochs", str(cfg["fit_epochs"])],
-                                        os.path.join(work, "logs", "fit.log"), "coarse-simulator fit")
+                ledger.ran("fit_s", _run(["experiments/fit_dynamics.py", "--data", data, "--model-out", model,
+                                          "--out", os.path.join(out, "coarse_sim_neural.json"),
+                                          "--max-epochs", str(cfg["fit_epochs"])],
+                                         os.path.join(work, "logs", "fit.log"), "coarse-simulator fit", child_env))
+            else:
+                reuse("fit_s", f"the fitted coarse simulator {model}")
         for s in range(cfg["seeds"]):
             if args.informed_checkpoint:
                 ii_ckpts[s] = args.informed_checkpoint
@@ -395,14 +611,18 @@ def main(argv=None):
             rd = os.path.join(work, "runs", f"informed_init_s{s}")
             ii_runs.append(rd)
             ii_ckpts[s] = os.path.join(rd, "ckpt")
-            if os.path.exists(os.path.join(rd, "summary.json")):
+            done = _run_summary(rd)
+            if done is not None and done.get("episodes", 0) >= cfg["ii_episodes"]:
+                reuse(f"informed_init_s{s}_s", f"the informed-init run {rd} ({done['episodes']} episodes)",
+                      done.get("wallclock_s"))
                 continue
             stage(f"informed initialisation in the learned simulator, seed {s} ({cfg['ii_episodes']} episodes)")
-            t = _run(["experiments/online.py", "--robot", "learned", "--learned-model", model, "--episodes",
-                      str(cfg["ii_episodes"]), "--seed", str(s), "--eval-every", "0", "--run-dir", rd, "--resume",
-                      "--no-tqdm", "--cache-dir", args.cache_dir],
-                     os.path.join(work, "logs", f"informed_init_s{s}.log"), "informed initialisation")
-            timings[f"informed_init_s{s}_s"] = t
+            log = os.path.join(work, "logs", f"informed_init_s{s}.log")
+            ledger.ran(f"informed_init_s{s}_s", progress.run(
+                f"informed_init_s{s}", rd, cfg["ii_episodes"],
+                ["experiments/online.py", "--robot", "learned", "--learned-model", model, "--episodes",
+                 str(cfg["ii_episodes"]), "--seed", str(s), "--eval-every", "0", "--run-dir", rd, "--resume",
+                 "--no-tqdm", "--cache-dir", args.cache_dir], log, "informed initialisation", child_env))
     if bar:
         bar.update(1)
 
@@ -420,17 +640,22 @@ def main(argv=None):
             elif m == "mjx":
                 cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
                         "--init-seed-index", str(mjx_seed_index[s])]
-            done = os.path.exists(os.path.join(rd, "summary.json")) and \
-                json.load(open(os.path.join(rd, "summary.json")))["episodes"] >= cfg["episodes"]
-            if not done:
-                jobs.append((m, s, cmd, os.path.join(work, "logs", f"online_{m}_s{s}.log")))
-    stage(f"online fine-tuning: {len(jobs)} runs of {cfg['episodes']} trajectories, {cfg['jobs']} in parallel")
+            done = _run_summary(rd)
+            if done is not None and done.get("episodes", 0) >= cfg["episodes"]:
+                reuse(f"online_{m}_s{s}_s", f"the finished online run {rd} ({done['episodes']} episodes)",
+                      done.get("wallclock_s"))
+            else:
+                jobs.append((m, s, rd, cmd, os.path.join(work, "logs", f"online_{m}_s{s}.log")))
+    stage(f"online fine-tuning: {len(jobs)} runs of {cfg['episodes']} trajectories, {cfg['jobs']} in parallel"
+          + (f"; progress every {args.progress_every:g} s, logs in {os.path.join(work, 'logs')}" if jobs else ""))
     with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as pool:
-        futs = {pool.submit(_run, cmd, log, f"online {m} seed {s}"): (m, s) for m, s, cmd, log in jobs}
+        futs = {pool.submit(progress.run, f"{m}_s{s}", rd, cfg["episodes"], cmd, log, f"online {m} seed {s}",
+                            child_env): (m, s) for m, s, rd, cmd, log in jobs}
         for f in cf.as_completed(futs):
             m, s = futs[f]
-            timings[f"online_{m}_s{s}_s"] = f.result()
-            stage(f"online {m} seed {s} done in {timings[f'online_{m}_s{s}_s']:.0f} s")
+            ledger.ran(f"online_{m}_s{s}_s", f.result())
+            stage(f"online {m} seed {s} done in {ledger.steps[f'online_{m}_s{s}_s']:.0f} s")
+    progress.close()
     if bar:
         bar.update(1)
 
@@ -466,13 +691,32 @@ def main(argv=None):
 
     trj.standard_set("test", cache_dir=args.cache_dir)  # generate / cache once, before the workers
     todo = [sp for sp in specs if not _fresh(sp)]
-    stage(f"evaluating {len(todo)} controller/payload combinations on {cfg['test_n']} test trajectories")
+    reused_evals = [sp["name"] for sp in specs if sp not in todo]
+    for name in reused_evals:
+        with open(os.path.join(out, "eval", name + ".json")) as fh:
+            ledger.reused(f"eval_{name}_s", json.load(fh).get("wallclock_s"))
+    if reused_evals:
+        reused_msgs.append(f"{len(reused_evals)} evaluations in {os.path.join(out, 'eval')}")
+    stage(f"evaluating {len(todo)} of {len(specs)} controller/payload combinations on {cfg['test_n']} test "
+          f"trajectories, {cfg['jobs']} in parallel"
+          + (f"; reusing {len(reused_evals)} earlier results (same spec and checkpoint) from "
+             f"{os.path.join(out, 'eval')}: {', '.join(reused_evals)}" if reused_evals else ""))
     t_eval = time.perf_counter()
     with cf.ProcessPoolExecutor(max_workers=cfg["jobs"], mp_context=mp.get_context("spawn")) as pool:
-        for sp, res in zip(todo, pool.map(eval_worker, todo)):
+        futs = {pool.submit(eval_worker, sp): sp for sp in todo}
+        for k, f in enumerate(cf.as_completed(futs), 1):
+            sp, res = futs[f], f.result()
             provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
-    timings["evaluation_s"] = time.perf_counter() - t_eval
-    evals = {sp["name"]: json.load(open(os.path.join(out, "eval", sp["name"] + ".json"))) for sp in specs}
+            ledger.ran(f"eval_{sp['name']}_s", res["wallclock_s"])
+            stage(f"evaluated {sp['name']} ({k}/{len(todo)}): Σ error {res['sum_error_1e-2rad']:.2f}e-2 rad")
+    if todo:
+        ledger.ran("evaluation_s", time.perf_counter() - t_eval)
+    else:
+        ledger.reused("evaluation_s")
+    evals = {}
+    for sp in specs:
+        with open(os.path.join(out, "eval", sp["name"] + ".json")) as fh:
+            evals[sp["name"]] = json.load(fh)
     if bar:
         bar.update(1)
 
@@ -480,7 +724,8 @@ def main(argv=None):
     hs = args.hidden_seed
     ilc = None
     if args.ilc_json and os.path.exists(os.path.join(ROOT, args.ilc_json)):
-        ilc = json.load(open(os.path.join(ROOT, args.ilc_json)))
+        with open(os.path.join(ROOT, args.ilc_json)) as fh:
+            ilc = json.load(fh)
     from srcp_jax import evaluation as ev
 
     tables, summary_methods = [], {}
@@ -488,10 +733,12 @@ def main(argv=None):
         cols = {"baseline (ID)": pooled([evals[f"baseline_h{hs}_p{p:g}"]]),
                 "position PD": pooled([evals[f"position_pd_h{hs}_p{p:g}"]]),
                 "velocity PD": pooled([evals[f"velocity_pd_h{hs}_p{p:g}"]])}
+        ilc_entry = None
         if ilc is not None:
             for e in ilc.get("entries", []):
-                if abs(float(e.get("payload_kg", -1)) - p) < 1e-9:
-                    cols["ILC (privileged: practises on the test trajectory)"] = e
+                if abs(float(e.get("payload_kg", -1)) - p) < 1e-9 and int(e.get("hidden_seed", hs)) == hs:
+                    ilc_entry = dict(e, source=args.ilc_json)
+                    cols[ilc_label(e)] = e
         for m in methods:
             cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in range(cfg["seeds"])])
         if args.mean_inference:
@@ -499,8 +746,7 @@ def main(argv=None):
                 cols[LABELS[m] + MEAN_LABEL] = pooled(
                     [evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in range(cfg["seeds"])])
         base_sum, base_ee = cols["baseline (ID)"]["sum_error_1e-2rad"], cols["baseline (ID)"]["ee_error_cm"]
-        tables.append(f"### Payload {p:g} kg (hidden seed {hs}, {cfg['test_n']} test trajectories, "
-                      f"{cfg['seeds']} seed(s))\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
+        tables.append(payload_heading(p, hs, cfg["test_n"], cfg["seeds"], ilc_entry) + "\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
                       + ev.format_table1(cols) + "\n\nTable II: EE position error, cm\n\n" + ev.format_table2(cols))
         smooth = ["| controller | Σ mean |q̇ error| (rad/s) | jerk RMS (rad/s³) | at bound | clipped | max |q_f − q_r| (rad) | aborts / 100 |",
                   "|---|---|---|---|---|---|---|"]
@@ -545,10 +791,15 @@ def main(argv=None):
     for m in methods:
         logs[LABELS[m]] = evals[f"{m}_s0_h{hs}_p0"]["plot_log"]
     plot_fig3(out, logs)
-    summary = {"preset": args.preset, "config": cfg, "methods": summary_methods, "timings_s": timings,
-               "wallclock_total_s": time.perf_counter() - _T0, "curves": curves,
+    ledger.save()
+    summary = {"preset": args.preset, "config": cfg, "methods": summary_methods,
+               # each step's time when it was computed (kept when a rerun reuses it; null: not recorded)
+               "timings_s": ledger.steps, "reused": ledger.this["reused"],
+               "wallclock_total_s": ledger.total_s(), "wallclock_this_invocation_s": time.perf_counter() - _T0,
+               "curves": curves, "curve_smoothing": f"trailing moving mean over {SMOOTH_WINDOW} episodes",
                **provenance.provenance({"preset": args.preset, **cfg, "hidden_seed": hs},
                                        {"seeds": list(range(cfg["seeds"])), "hidden_seed": hs})}
+    summary["git_commit"] = commit  # the tree when this command started (see child_env)
     provenance.write_json(os.path.join(out, "summary.json"), summary)
     if bar:
         bar.update(1)
@@ -562,6 +813,9 @@ def main(argv=None):
             print(f"{e['label']} | {p:g} kg | {x['sum_error_1e-2rad']['mean']:.2f}"
                   f"{'' if ci is None else f' ± {ci:.2f}'} | {x['improvement_x']:.2f}x | {x['ee_improvement_x']:.2f}x | "
                   f"{e['trajectories_to_2x']}")
+    if reused_msgs:
+        print(f"reused from earlier invocations (their original timings kept in {out}/timings.json): "
+              + "; ".join(reused_msgs))
     print(f"wrote {out}/summary.json, tables.md, fig3_tracking.png, fig4_learning_curves.png "
           f"({time.perf_counter() - _T0:.0f} s)")
 

@@ -99,6 +99,13 @@ def test_unknown_override_lists_the_valid_keys(online_cli, tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_out_of_range_discount_is_rejected(online_cli, tmp_path, capsys):
+    code, out, err, msg = run_main(online_cli["main"], ["--override", "sac.discount=2", "--run-dir",
+                                                        str(tmp_path / "r")] + TINY, capsys)
+    assert code == 2 and "discount" in last_line(err) and "Traceback" not in err
+    assert not (tmp_path / "r").exists()
+
+
 def test_every_online_flag_has_help_and_defaults_are_shown(online_cli):
     ap = online_cli["build_parser"]()
     missing = [a.option_strings for a in ap._actions if not a.help]
@@ -110,7 +117,7 @@ def test_every_online_flag_has_help_and_defaults_are_shown(online_cli):
     assert "implies --init checkpoint" in text
 
 
-@pytest.mark.parametrize("name", ["evaluate.py"])
+@pytest.mark.parametrize("name", ["evaluate.py", "reproduce_paper.py", "ablations.py"])
 def test_other_clis_show_defaults(name):
     r = subprocess.run([sys.executable, str(EXP / name), "--help"], cwd=ROOT, env=ENV, capture_output=True,
                        text=True, timeout=300)
@@ -197,3 +204,152 @@ def test_evaluate_policy_falls_back_to_the_previous_intact_checkpoint(evaluate_c
     code, out, err, msg = run_main(evaluate_cli["main"], ["--policy", str(tmp_path / "nope"), "--trajectories",
                                                           "test", "--n", "1", "--out", str(tmp_path / "ev")], capsys)
     assert code == 1 and "does not exist" in msg and not (tmp_path / "ev").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# reproduce_paper.py: tables, figures, progress, reuse
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rp():
+    return script("reproduce_paper.py")
+
+
+def test_ilc_column_is_labelled_with_its_own_trajectory_count(rp):
+    ilc = {"n_trajectories": 100, "source": "results/baseline_ilc/ilc_eval.json"}
+    h = rp["payload_heading"](0.9, 0, 30, 1, ilc)
+    assert "30 test trajectories" in h and "ILC column: 100 test trajectories" in h and ilc["source"] in h
+    assert "ILC" not in rp["payload_heading"](0.0, 0, 30, 1, None)
+    assert "100 test trajectories" in rp["ilc_label"](ilc)
+
+
+def _line_colors(fig) -> dict:
+    """label (a corrected reference counted as its method's) -> set of colours over all panels."""
+    from matplotlib.colors import to_hex
+
+    out = {}
+    for ax in fig.axes:
+        for ln in ax.lines:
+            lab = ln.get_label().replace(": corrected reference", "")
+            if not lab.startswith("_"):
+                out.setdefault(lab, set()).add(to_hex(ln.get_color()))
+    return out
+
+
+def test_fig3_keeps_one_distinct_colour_per_method_across_panels(rp):
+    import matplotlib.pyplot as plt
+
+    T = 30
+    t = np.linspace(0, 1, T)[:, None]
+    q_ref = np.tile(t, (1, 7))
+
+    def log(shift):
+        q = q_ref + shift
+        return {"q_ref": q_ref.tolist(), "q_obs": q.tolist(), "q_cmd": (q_ref - shift).tolist(),
+                "ee_ref": q_ref[:, :3].tolist(), "ee_obs": q[:, :3].tolist()}
+
+    labels = ["baseline", "B+SRCP", "B+SRCP+InformedInit", "B+SRCP+MJX-pretrained"]
+    fig = rp["figure_fig3"]({lab: log(0.01 * (k + 1)) for k, lab in enumerate(labels)})
+    colors = _line_colors(fig)
+    assert set(colors) == {"reference", *labels}
+    assert all(len(c) == 1 for c in colors.values()), colors  # one colour per method in every panel
+    assert len({next(iter(c)) for c in colors.values()}) == len(colors)  # and no colour used twice
+    assert all(ax.get_ylabel() and ax.get_xlabel() for ax in fig.axes)
+    plt.close(fig)
+
+
+def _fake_run(d: Path, n: int, scale: float) -> str:
+    d.mkdir(parents=True)
+    rows = ["episode,reward_mean,sum_error_1e-2rad,vel_error_sum"]
+    rows += [f"{e},{scale * e / n},{scale * (10 - 5 * e / n)},{scale}" for e in range(n)]
+    (d / "metrics.csv").write_text("\n".join(rows) + "\n")
+    return str(d)
+
+
+def test_fig4_has_y_labels_with_units_and_states_its_smoothing(rp, tmp_path):
+    import matplotlib.pyplot as plt
+
+    runs = {"B+SRCP": [_fake_run(tmp_path / "r0", 30, 1.0), _fake_run(tmp_path / "r1", 30, 1.1)],
+            "B+SRCP+InformedInit": [_fake_run(tmp_path / "i0", 30, 0.9)]}
+    fig, data = rp["figure_fig4"](runs, [_fake_run(tmp_path / "ii0", 20, 0.5)], {"sum": 7.0, "vel": 1.0})
+    for ax in fig.axes:
+        assert "[" in ax.get_ylabel() or "(unitless)" in ax.get_ylabel()
+        assert f"moving mean of {rp['SMOOTH_WINDOW']}" in ax.get_title()
+    assert f"moving mean over {rp['SMOOTH_WINDOW']} training episodes" in fig._suptitle.get_text()
+    colors = _line_colors(fig)
+    assert colors[rp["II_LABEL"]] == colors["B+SRCP+InformedInit"]  # the pretraining curve in its method's colour
+    assert len(colors["B+SRCP"]) == len(colors["B+SRCP+InformedInit"]) == 1
+    assert colors["B+SRCP"] != colors["B+SRCP+InformedInit"] != colors["baseline"]
+    assert len(data["Σ joint pos. error (real)"]["B+SRCP"]["x"]) == 30
+    plt.close(fig)
+
+
+def test_run_progress_prints_episode_counts_while_a_run_trains(rp, tmp_path):
+    """A stand-in run (a subprocess writing 3 of its 5 metrics rows, then working on) is reported
+    as 'name: episode 3/5' by the progress thread."""
+    run = tmp_path / "run"
+    run.mkdir()
+    body = ("import time, pathlib; p = pathlib.Path(%r); "
+            "p.write_text('episode,x\\n0,1\\n1,1\\n2,1\\n'); time.sleep(3)") % str(run / "metrics.csv")
+    said = []
+    prog = rp["RunProgress"](said.append, every=0.5)
+    wall = prog.run("random_s0", str(run), 5, ["-c", body], str(tmp_path / "log"), "stand-in")
+    prog.close()
+    assert wall >= 3.0
+    assert any(line.startswith("random_s0: episode 3/5") for line in said), said
+    assert not prog.lines()  # finished runs are no longer reported
+
+
+def test_ledger_keeps_the_original_timings_on_reuse(rp, tmp_path):
+    first = rp["Ledger"](str(tmp_path))
+    first.ran("online_random_s0_s", 500.0)
+    first.ran("evaluation_s", 60.0)
+    total = first.total_s()
+    again = rp["Ledger"](str(tmp_path))  # a rerun that reuses both steps
+    again.reused("online_random_s0_s", 3.0)
+    again.reused("evaluation_s")
+    assert again.steps == {"online_random_s0_s": 500.0, "evaluation_s": 60.0}
+    assert again.total_s() == pytest.approx(total)  # an invocation that only reused adds nothing
+    saved = json.loads((tmp_path / "timings.json").read_text())
+    assert saved["steps_s"]["online_random_s0_s"] == 500.0
+    assert [i["reused"] for i in saved["invocations"]] == [[], ["online_random_s0_s", "evaluation_s"]]
+    fresh = rp["Ledger"](str(tmp_path / "new"))
+    (tmp_path / "new").mkdir()
+    fresh.reused("online_random_s0_s", 42.0)  # no earlier ledger: the run's own record is used
+    assert fresh.steps["online_random_s0_s"] == 42.0
+
+
+def _git_status(paths) -> str:
+    return subprocess.run(["git", "status", "--porcelain", "--untracked-files=all", "--", *paths], cwd=ROOT,
+                          capture_output=True, text=True).stdout
+
+
+@pytest.mark.slow
+def test_quick_preset_writes_an_untracked_folder_and_a_rerun_reuses_with_original_timings(tmp_path):
+    work = tmp_path / "runs"
+    cmd = [sys.executable, str(EXP / "reproduce_paper.py"), "--preset", "quick", "--methods", "random",
+           "--episodes", "1", "--test-n", "1", "--extra-hidden-seed", "-1", "--eval-every", "0",
+           "--eval-trajectories", "1", "--jobs", "2", "--runs-dir", str(work), "--progress-every", "2",
+           "--online-arg=--max-train-length=80", "--online-arg=--train-trajectories=16", "--no-tqdm"]
+    before = _git_status(["results", "models"])
+    r1 = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=1200)
+    assert r1.returncode == 0, r1.stdout[-3000:] + r1.stderr[-3000:]
+    out = work / "results"  # the default --out: inside the (git-ignored) runs folder
+    s1 = json.loads((out / "summary.json").read_text())
+    assert "evaluating 8 of 8 controller/payload combinations" in r1.stdout and "reusing" not in r1.stdout
+    assert "random_s0: episode " in r1.stdout  # live progress of the fine-tuning run
+    assert s1["reused"] == [] and s1["timings_s"]["online_random_s0_s"] > 0
+    run_summary = json.loads((work / "runs" / "random_s0" / "summary.json").read_text())
+    if "SRCP_GIT_COMMIT" not in os.environ and s1["git_commit"] != "unknown":
+        assert run_summary["git_commit"] == s1["git_commit"] + " (from SRCP_GIT_COMMIT)"  # the tree at the start
+
+    r2 = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=1200)
+    assert r2.returncode == 0, r2.stdout[-3000:] + r2.stderr[-3000:]
+    s2 = json.loads((out / "summary.json").read_text())
+    assert "evaluating 0 of 8 controller/payload combinations" in r2.stdout
+    assert "reusing the finished online run" in r2.stdout and "reused from earlier invocations" in r2.stdout
+    assert s2["timings_s"] == s1["timings_s"]  # the original timings, not those of the reuse
+    assert s2["wallclock_total_s"] == pytest.approx(s1["wallclock_total_s"])
+    assert "online_random_s0_s" in s2["reused"] and "evaluation_s" in s2["reused"]
+    assert _git_status(["results", "models"]) == before  # nothing tracked was touched
