@@ -27,7 +27,7 @@ from mujoco import mjx  # noqa: E402
 from experiments.cli_types import positive_int  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 from srcp_jax import trajectories as trj  # noqa: E402
-from srcp_jax.envs import lean_step  # noqa: E402
+from srcp_jax.envs import physics_steps  # noqa: E402
 from srcp_jax.envs.mjx_env import MJXEnv  # noqa: E402
 
 
@@ -80,7 +80,7 @@ def profile(env, impl: str, n: int) -> list[dict]:
     s = jax.jit(jax.vmap(env.reset))(rng)
     u = jnp.full((n, env.action_size), 0.5)
     m = env.mx
-    step = lean_step.physics_step_fn(env.physics_step, env.m_cpu)
+    step = physics_steps.physics_step_fn(env.physics_step, env.m_cpu)
 
     def physics(d):
         return jax.lax.scan(lambda d, _: (step(m, d), None), d, None, length=env.ctl_cfg.substeps)[0]
@@ -123,8 +123,8 @@ def main(argv=None):
                     help="also time this many control steps of one unbatched env per implementation")
     ap.add_argument("--smooth-reset", action="store_true",
                     help="also the first --physics-steps entry with the session-7 MJX-stage reset")
-    ap.add_argument("--physics-steps", nargs="+", default=["lean"], choices=lean_step.PHYSICS_STEPS,
-                    help="physics step(s) of the current env (envs/lean_step.py); each is profiled")
+    ap.add_argument("--physics-steps", nargs="+", default=["lean"], choices=physics_steps.PHYSICS_STEPS,
+                    help="physics step(s) of the current env (envs/physics_steps.py); each is profiled")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     bank = trj.standard_set("validation", 10, cache_dir=args.cache_dir)

@@ -30,7 +30,7 @@ from mujoco import mjx  # noqa: E402
 from srcp_jax import model as model_lib  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 from srcp_jax import trajectories as tr  # noqa: E402
-from srcp_jax.envs import lean_step  # noqa: E402
+from srcp_jax.envs import physics_steps  # noqa: E402
 from srcp_jax.envs.mjx_env import MJXEnv  # noqa: E402
 
 
@@ -87,7 +87,7 @@ def _time_physics(run, ds, ctrl, steps_per_call: int, reps: int):
 def bench_physics_mjx(m: mujoco.MjModel, n: int, substeps: int, reps: int, physics_step: str = "mjx"):
     mx = mjx.put_model(m)
     d0 = mjx.make_data(mx)
-    step = lean_step.physics_step_fn(physics_step, m)
+    step = physics_steps.physics_step_fn(physics_step, m)
 
     def run(d, ctrl):
         def body(d, _):
@@ -142,7 +142,7 @@ def main(argv=None):
     ap.add_argument("--skip-batch", action="store_true", help="no mujoco.batch row (e.g. already measured in this run)")
     ap.add_argument("--warp", action="store_true", help="also physics-only under impl='warp' (needs warp-lang)")
     ap.add_argument("--ff-period", type=int, default=1)
-    ap.add_argument("--physics-steps", nargs="+", default=["lean", "mjx"], choices=lean_step.PHYSICS_STEPS,
+    ap.add_argument("--physics-steps", nargs="+", default=["lean", "mjx"], choices=physics_steps.PHYSICS_STEPS,
                     help="'mjx': mjx.step; 'lean': mjx.step without the stages this model leaves empty; "
                          "'tree': the same equations unrolled body by body (envs/tree_step.py)")
     ap.add_argument("--out", default="runs/env_throughput.json")

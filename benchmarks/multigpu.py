@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 from srcp_jax import mdp  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
-from srcp_jax.envs import lean_step  # noqa: E402
+from srcp_jax.envs import physics_steps  # noqa: E402
 from srcp_jax.agents import SACConfig  # noqa: E402
 from srcp_jax.training import distributed as dist  # noqa: E402
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer  # noqa: E402
@@ -49,7 +49,7 @@ def env_info_of(kind: str, cache_dir: str) -> dict:
         info.update(train_trajectories=256, eval_trajectories=8, train_bank_seed=0, eval_bank_seed=1)
     else:
         info.update(train_trajectories=1000, eval_trajectories=8, train_run=0, cache_dir=cache_dir,
-                    randomize=False, eval_set="validation", physics_step=lean_step.default_physics_step())
+                    randomize=False, eval_set="validation", physics_step=physics_steps.default_physics_step())
     return info
 
 

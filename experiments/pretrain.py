@@ -100,9 +100,9 @@ def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[st
 def resolve_physics_step(name) -> str:
     """The physics step a fresh MJX run records in its env config: 'auto' (or none given) becomes
     the step it resolves to on this backend, so a checkpoint names the step that trained it."""
-    from srcp_jax.envs import lean_step
+    from srcp_jax.envs import physics_steps
 
-    return lean_step.default_physics_step() if name in (None, "auto") else name
+    return physics_steps.resolve_physics_step(name)
 
 
 def _env_cfg(env_info: dict):

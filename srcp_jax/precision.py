@@ -17,7 +17,7 @@ def full_precision(fn):
     parity test's episode, against the 1e-3 tolerance; with JAX_DEFAULT_MATMUL_PRECISION=highest
     (what this sets) it passed, and with the env wrapped in this (cd956bb) it passed with the
     tree step. Applied where those matmuls are written: every physics step
-    (`envs.lean_step.physics_step_fn`), the feed-forward's rigid-body ID (`rigid_id.inverse`) and
+    (`envs.physics_steps.physics_step_fn`), the feed-forward's rigid-body ID (`rigid_id.inverse`) and
     the trajectory generator's IK (`kinematics.ik`). Network matmuls (agent, learned dynamics) are
     not wrapped."""
 

@@ -10,6 +10,7 @@ from mujoco import mjx
 from conftest import mujoco_rollout
 from srcp_jax import model as model_lib
 from srcp_jax.envs import lean_step as ls
+from srcp_jax.envs import physics_steps
 
 
 def test_tree_solve_two_dof_by_hand():
@@ -80,4 +81,4 @@ def test_check_lean_model_names_what_it_cannot_do(arm):
     with pytest.raises(ValueError, match="integrator is not Euler"):
         ls.check_lean_model(m2)
     with pytest.raises(ValueError, match="physics step must be one of"):
-        ls.physics_step_fn("fast", m)
+        physics_steps.physics_step_fn("fast", m)

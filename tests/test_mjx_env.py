@@ -268,7 +268,7 @@ def test_physics_and_controller_matmuls_are_full_float32(env):
     checked on its own. A plain jnp matmul gets DEFAULT, so the check can tell them apart."""
     from mujoco import mjx
 
-    from srcp_jax.envs import lean_step
+    from srcp_jax.envs import physics_steps
 
     s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     u = jax.ShapeDtypeStruct((mdp.ACTION_SIZE,), jnp.float32)
@@ -281,7 +281,7 @@ def test_physics_and_controller_matmuls_are_full_float32(env):
         assert not _loose(dots), f"{name}: {len(_loose(dots))} of {len(dots)} not at HIGHEST: {_loose(dots)[0]}"
     d = mjx.make_data(env.mx)
     for name, want in (("lean", 75), ("mjx", 79)):
-        dots = _dots(jax.jit(lean_step.physics_step_fn(name, env.m_cpu)).lower(env.mx, d).as_text())
+        dots = _dots(jax.jit(physics_steps.physics_step_fn(name, env.m_cpu)).lower(env.mx, d).as_text())
         assert len(dots) >= want and not _loose(dots), (name, len(dots), _loose(dots)[:1])
     plain = _dots(jax.jit(lambda a: a @ a).lower(jnp.ones((3, 3))).as_text())
     assert plain and _loose(plain)

@@ -25,9 +25,7 @@ maintained: `qacc` holds the implicit-damping acceleration the step used.
 from __future__ import annotations
 
 import operator
-from typing import Optional
 
-import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -35,10 +33,6 @@ from mujoco import mjx
 from mujoco.mjx._src import forward as _fwd
 from mujoco.mjx._src import passive as _passive
 from mujoco.mjx._src import smooth as _smooth
-
-from srcp_jax.precision import full_precision
-
-PHYSICS_STEPS = ("lean", "mjx", "tree")
 
 
 def check_lean_model(m: mujoco.MjModel) -> None:
@@ -135,25 +129,3 @@ def lean_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     qacc = tree_solve(m.dof_parentid, M, qfrc)
     d = d.replace(qfrc_smooth=qfrc, qacc=qacc)
     return _fwd._advance(m, d, d.act_dot, qacc)
-
-
-def default_physics_step(backend: Optional[str] = None) -> str:
-    """The physics step 'auto' resolves to: 'tree' on accelerators (4.2x 'lean' in the full env on
-    an H100, benchmarks/results/env_throughput.json), 'lean' on CPU, where the tree step's unrolled
-    program compiles 7-11 s longer and runs the full env 0.65-0.70x as fast (128 envs, 2-core CPU;
-    benchmarks/results/env_throughput_cpu_tree.json)."""
-    return "lean" if (backend or jax.default_backend()) == "cpu" else "tree"
-
-
-def physics_step_fn(name: str, m: mujoco.MjModel):
-    """'lean' (checked against `m`), 'tree' (`envs/tree_step.py`, checked and built from `m`) or
-    'mjx' -> step(m_mjx, d) -> d, traced with full-float32 matmuls (`precision.full_precision`)."""
-    if name == "mjx":
-        return full_precision(mjx.step)
-    if name == "tree":
-        from srcp_jax.envs import tree_step  # imports this module
-        return full_precision(tree_step.make_tree_step(m))
-    if name == "lean":
-        check_lean_model(m)
-        return full_precision(lean_step)
-    raise ValueError(f"physics step must be one of {PHYSICS_STEPS}, got {name!r}")

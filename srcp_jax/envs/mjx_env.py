@@ -32,7 +32,7 @@ from srcp_jax import mdp
 from srcp_jax import model as model_lib
 from srcp_jax import rigid_id
 from srcp_jax.envs import common as _common
-from srcp_jax.envs import lean_step
+from srcp_jax.envs import physics_steps
 from srcp_jax.envs import tree_step
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (re-exported codes)
 
@@ -168,11 +168,10 @@ class MJXEnv:
         self.mx = mjx.put_model(self.m_cpu)
         # 'lean': mjx.step without the stages this model leaves empty (envs/lean_step.py; same
         # qpos/qvel); 'tree': the same physics unrolled body by body (envs/tree_step.py); 'mjx':
-        # mjx.step itself; 'auto': tree on accelerators, lean on CPU (lean_step.default_physics_step)
-        if physics_step == "auto":
-            physics_step = lean_step.default_physics_step()
+        # mjx.step itself; 'auto': tree on accelerators, lean on CPU (physics_steps.resolve_physics_step)
+        physics_step = physics_steps.resolve_physics_step(physics_step)
         self.physics_step = physics_step
-        self._physics_step = lean_step.physics_step_fn(physics_step, self.m_cpu)
+        self._physics_step = physics_steps.physics_step_fn(physics_step, self.m_cpu)
         self._gravity = tree_step.make_gravity_bias(self.m_cpu)  # the reset's static load
         self.nom_cpu = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(params))
         self.chain = rigid_id.SerialChain.from_model(self.nom_cpu)  # the feed-forward's rigid model
