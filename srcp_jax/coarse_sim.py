@@ -32,7 +32,7 @@ import dataclasses
 import json
 import os
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Optional
 
 import flax.linen as nn
 import flax.struct
@@ -42,7 +42,7 @@ import numpy as np
 import optax
 
 from srcp_jax import dynamics_data as dd
-from srcp_jax.configs import check_fields
+from srcp_jax.configs import Config
 
 IN_SIZE, OUT_SIZE = 28, 14
 FORMAT_VERSION = "srcp_jax.coarse_sim/1"
@@ -53,7 +53,7 @@ class CoarseSimFileError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class CoarseSimConfig:
+class CoarseSimConfig(Config):
     hidden: tuple = (64, 32)
     activation: str = "tanh"
     predict_delta: bool = True
@@ -77,16 +77,6 @@ class CoarseSimConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not (self.learning_rate > 0 and 0.0 < self.val_fraction < 1.0):
             raise ValueError("learning_rate must be > 0 and val_fraction in (0, 1)")
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "CoarseSimConfig":
-        check_fields(cls, d)
-        return cls(**dict(d))
 
 
 class MLP(nn.Module):

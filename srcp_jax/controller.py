@@ -27,12 +27,13 @@ import numpy as np
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import model as model_lib
+from srcp_jax.configs import Config
 
 KINDS = ("id", "position_pd", "velocity_pd")
 
 
 @dataclasses.dataclass(frozen=True)
-class ControllerConfig:
+class ControllerConfig(Config):
     """Vendor controller settings. Gains are link-side PD gains per joint (Nm/rad, Nm s/rad).
 
     Defaults were calibrated on *training* trajectories so the baseline's tracking errors match
@@ -70,13 +71,6 @@ class ControllerConfig:
 
     def replace(self, **kw) -> "ControllerConfig":
         return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ControllerConfig":
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
     def config_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]

@@ -58,6 +58,7 @@ import numpy as np
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import evaluation as ev
+from srcp_jax.configs import Config
 
 ILC_LABEL = "ILC (privileged: practises on the test trajectory)"
 VELOCITY_MODES = ("derived", "independent", "none")
@@ -72,7 +73,7 @@ def _seven(x, name: str) -> tuple:
 
 
 @dataclasses.dataclass(frozen=True)
-class ILCConfig:
+class ILCConfig(Config):
     """ILC settings (see the module docstring). Gains may be given as a scalar or 7 values.
 
     Defaults: the best final-iteration (K = 10) mean Σ error of the grid lead {0, 1, 2} x L_q {0.5, 1}
@@ -114,9 +115,6 @@ class ILCConfig:
 
     def replace(self, **kw) -> "ILCConfig":
         return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 def correction_bounds(cfg: ILCConfig) -> tuple[np.ndarray, np.ndarray]:

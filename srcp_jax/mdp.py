@@ -78,6 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srcp_jax import baxter_facts
+from srcp_jax import configs
 
 NUM_JOINTS = baxter_facts.NUM_JOINTS
 POINT_SIZE = 2 * NUM_JOINTS  # p = [q, qd]
@@ -222,30 +223,14 @@ class MDPConfig:
         """JSON-ready dict (per-joint tuples become lists). Options beyond the paper are written
         only where they differ from the paper's value, so the paper configuration keeps the hash
         it had before the options existed."""
-        d = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if f.name in OPTION_FIELDS and v == f.default:
-                continue
-            d[f.name] = list(v) if isinstance(v, tuple) else v
-        return d
+        return configs.to_dict(self, omit_defaults=OPTION_FIELDS)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MDPConfig":
         """Inverse of `to_dict`. Every field must be present and no other key is accepted, except
         the options beyond the paper (`OPTION_FIELDS`): configs saved before they existed get the
         paper's values."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        missing = sorted(names - set(d) - set(OPTION_FIELDS))
-        if unknown or missing:
-            parts = []
-            if unknown:
-                parts.append(f"unknown keys {unknown}")
-            if missing:
-                parts.append(f"missing keys {missing}")
-            raise ValueError("MDPConfig.from_dict: " + "; ".join(parts))
-        return cls(**dict(d))
+        return configs.from_dict(cls, d, required=True, optional=OPTION_FIELDS)
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces): what `config_hash` hashes."""

@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 
 from srcp_jax import baxter_facts as bf
-from srcp_jax.configs import check_fields
+from srcp_jax.configs import Config
 
 _T7 = tuple[float, float, float, float, float, float, float]
 
@@ -45,7 +45,7 @@ def _t(x) -> tuple:
 
 
 @dataclasses.dataclass(frozen=True)
-class ArmParams:
+class ArmParams(Config):
     """Physical parameters of the flexible arm. Tags as in docs/baxter_facts.md.
 
     Defaults (all per joint S0..W2 unless stated):
@@ -109,14 +109,6 @@ class ArmParams:
     def replace(self, **kw) -> "ArmParams":
         kw = {k: (_t(v) if isinstance(v, (list, np.ndarray)) else v) for k, v in kw.items()}
         return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ArmParams":
-        check_fields(cls, d)
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
     def config_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]

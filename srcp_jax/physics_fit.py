@@ -74,6 +74,7 @@ import numpy as np
 from srcp_jax import baxter_facts as bf
 from srcp_jax import controller as ctl
 from srcp_jax import model as model_lib
+from srcp_jax.configs import Config
 
 FORMAT_VERSION = "srcp_jax.physics_fit/1"
 
@@ -101,7 +102,7 @@ _LINK_TAGS = _JOINT_TAGS + ("hand",)
 
 
 @dataclasses.dataclass(frozen=True)
-class ParamSpace:
+class ParamSpace(Config):
     """x (size,) <-> ArmParams around `base` (module docstring)."""
 
     groups: tuple = DEFAULT_GROUPS
@@ -199,13 +200,6 @@ class ParamSpace:
         for n, v, g in zip(self.names(), x, [g for g in self.groups for _ in range(self.group_size(g))]):
             out[n] = float(v) if g in SHIFT_GROUPS else float(math.exp(v))
         return out
-
-    def to_dict(self) -> dict:
-        return {"groups": list(self.groups), "per_link_mass": self.per_link_mass, "base": self.base.to_dict()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ParamSpace":
-        return cls(tuple(d["groups"]), bool(d["per_link_mass"]), model_lib.ArmParams.from_dict(d["base"]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -477,7 +471,7 @@ class Evaluator:
 
 
 @dataclasses.dataclass(frozen=True)
-class FitConfig:
+class FitConfig(Config):
     groups: tuple = DEFAULT_GROUPS
     per_link_mass: bool = False
     latency_grid: tuple = tuple(range(0, 9))  # inner steps (ms)
@@ -503,15 +497,6 @@ class FitConfig:
             raise ValueError("max_evals and patience must be >= 1")
         if min(self.scale_q, self.scale_qd, self.prior_sd_log, self.prior_sd_shift, self.diff_step) <= 0:
             raise ValueError("scales, prior SDs and diff_step must be positive")
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["groups"], d["latency_grid"] = list(self.groups), list(self.latency_grid)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FitConfig":
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
 @dataclasses.dataclass

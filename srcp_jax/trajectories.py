@@ -72,7 +72,7 @@ import os
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Sequence, Union
+from typing import Callable, Mapping, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -81,7 +81,7 @@ import numpy as np
 from srcp_jax import baxter_facts as bf
 from srcp_jax import kinematics as kin
 from srcp_jax import provenance
-from srcp_jax.configs import check_fields
+from srcp_jax.configs import Config
 
 FORMAT_VERSION = "srcp_jax.trajectories/1"  # layout of the saved file
 GENERATOR_VERSION = "srcp-traj-1"  # bump when the sampling/IK/time parametrisation changes
@@ -130,7 +130,7 @@ def joint_vector(values: Union[Mapping[str, float], Sequence[float], float], def
 
 
 @dataclasses.dataclass(frozen=True)
-class TrajectoryConfig:
+class TrajectoryConfig(Config):
     """How random reference trajectories are drawn. Saved with every set (`metadata['config']`).
 
     Region and orientation: see the module docstring for the reasoning behind the defaults.
@@ -204,19 +204,6 @@ class TrajectoryConfig:
 
     def acceleration_limits(self) -> np.ndarray:
         return self.speed_fractions() * bf.QDD_LIMIT
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["joint_speed_fraction"] = [list(p) for p in self.joint_speed_fraction]
-        return json.loads(json.dumps(d))
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "TrajectoryConfig":
-        check_fields(cls, d)
-        kw = dict(d)
-        if "joint_speed_fraction" in kw:
-            kw["joint_speed_fraction"] = tuple(tuple(p) for p in kw["joint_speed_fraction"])
-        return cls(**kw)
 
 
 # --------------------------------------------------------------------------- sampling

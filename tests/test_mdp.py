@@ -424,11 +424,11 @@ def test_config_round_trip_and_hash():
 
 def test_from_dict_key_errors():
     d = CFG.to_dict()
-    with pytest.raises(ValueError, match="unknown keys.*bogus"):
+    with pytest.raises(ValueError, match="unknown MDPConfig fields.*bogus"):
         mdp.MDPConfig.from_dict({**d, "bogus": 1})
     d2 = dict(d)
     del d2["l_q"]
-    with pytest.raises(ValueError, match="missing keys.*l_q"):
+    with pytest.raises(ValueError, match="missing MDPConfig fields.*l_q"):
         mdp.MDPConfig.from_dict(d2)
 
 

@@ -54,7 +54,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from srcp_jax.configs import check_fields
+from srcp_jax import configs
 from srcp_jax.agents import distributions
 from srcp_jax.agents.networks import Actor, TwinCritic, init_actor, init_critic
 from srcp_jax.agents.replay import ReplayBuffer, Transition, replay_sample
@@ -64,7 +64,7 @@ BETA_SAMPLERS = ("implicit", "jax")
 
 
 @dataclasses.dataclass(frozen=True)
-class SACConfig:
+class SACConfig(configs.Config):
     # Networks (paper: 112 -> 80 -> 80 -> 28 actor, (112 + 14) -> 80 -> 80 -> 1 twin critics).
     obs_size: int = 112
     action_size: int = 14
@@ -95,20 +95,21 @@ class SACConfig:
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
-    # Data flow (used by the training loops, not by `update`).
+    # Data flow of the online loop (pretraining takes these from PretrainConfig,
+    # `training.pretrain.resolve_sac_config`; the online loop's utd is OnlineConfig.utd).
     replay_capacity: int = 100_000
     learning_starts: int = 1000
-    utd: int = 1  # updates per environment step (the paper's replay ratio of 1)
 
     def __post_init__(self):
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if self.beta_sampler not in BETA_SAMPLERS:
             raise ValueError(f"beta_sampler must be one of {BETA_SAMPLERS}, got {self.beta_sampler!r}")
-        if self.lr_period_updates <= 0 or self.target_update_period <= 0:
-            raise ValueError("lr_period_updates and target_update_period must be positive")
         for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
             object.__setattr__(self, name, tuple(int(s) for s in getattr(self, name)))
+        err = _range_error(self)
+        if err:
+            raise ValueError(err)
 
     def resolved_target_entropy(self) -> float:
         if self.target_entropy is not None:
@@ -119,16 +120,52 @@ class SACConfig:
         per_dim = special.betaln(c, c) - 2.0 * (c - 1.0) * special.digamma(c) + (2.0 * c - 2.0) * special.digamma(2.0 * c)
         return float(self.action_size * per_dim)
 
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
-            d[name] = list(d[name])
-        return d
-
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SACConfig":
-        check_fields(cls, d)
-        return cls(**d)
+        """Strict (`configs.from_dict`); keys of older files that this version drops: `LEGACY_FIELDS`."""
+        return configs.from_dict(cls, d, legacy=LEGACY_FIELDS)
+
+
+# Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
+# step) was never read from SACConfig by either loop (the online loop's is OnlineConfig.utd,
+# pretraining's follows from PretrainConfig.updates_per_iteration), so dropping it changes nothing.
+LEGACY_FIELDS = {"utd": "unused; the online loop's is OnlineConfig.utd"}
+
+_POSITIVE_INTS = ("obs_size", "action_size", "num_critics", "beta_num_proposals", "batch_size",
+                  "target_update_period", "lr_period_updates", "replay_capacity")
+_POSITIVE_FLOATS = ("beta_param_scale", "init_temperature", "target_entropy_concentration", "lr_min", "lr_max",
+                    "adam_eps", "tanh_gaussian_min_std", "reward_scale")
+# field -> (low, high, low inclusive, high inclusive)
+_INTERVALS = {"discount": (0.0, 1.0, True, False), "tau": (0.0, 1.0, False, True),
+              "beta_param_min": (0.0, 1.0, False, True), "sample_eps": (0.0, 0.5, False, False),
+              "adam_b1": (0.0, 1.0, True, False), "adam_b2": (0.0, 1.0, True, False)}
+
+
+def _range_error(cfg: SACConfig):
+    """The first out-of-range field of `cfg` as a one-line message naming it, or None."""
+    for name in _POSITIVE_INTS:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+            return f"SACConfig.{name} must be a positive integer, got {v!r}"
+    if cfg.learning_starts < 0 or isinstance(cfg.learning_starts, bool):
+        return f"SACConfig.learning_starts must be an integer >= 0, got {cfg.learning_starts!r}"
+    for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
+        if not getattr(cfg, name) or min(getattr(cfg, name)) <= 0:
+            return f"SACConfig.{name} must be positive layer widths, got {getattr(cfg, name)}"
+    for name in _POSITIVE_FLOATS:
+        v = getattr(cfg, name)
+        if not (np.isfinite(v) and v > 0):
+            return f"SACConfig.{name} must be a finite number > 0, got {v!r}"
+    for name, (lo, hi, lo_in, hi_in) in _INTERVALS.items():
+        v = getattr(cfg, name)
+        ok = np.isfinite(v) and (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
+        if not ok:
+            return f"SACConfig.{name} must be in {'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}, got {v!r}"
+    if cfg.lr_max < cfg.lr_min:
+        return f"SACConfig.lr_max must be >= lr_min ({cfg.lr_min:g}), got {cfg.lr_max!r}"
+    if cfg.target_entropy is not None and not np.isfinite(cfg.target_entropy):
+        return f"SACConfig.target_entropy must be None or finite, got {cfg.target_entropy!r}"
+    return None
 
 
 class SACAgent(struct.PyTreeNode):

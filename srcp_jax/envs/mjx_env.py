@@ -27,6 +27,7 @@ import numpy as np
 from mujoco import mjx
 
 from srcp_jax import baxter_facts as bf
+from srcp_jax import configs
 from srcp_jax import controller as ctl
 from srcp_jax import mdp
 from srcp_jax import model as model_lib
@@ -38,7 +39,7 @@ from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  #
 
 
 @dataclasses.dataclass(frozen=True)
-class RandomizationConfig:
+class RandomizationConfig(configs.Config):
     """Per-episode domain randomisation (multiplicative U(lo, hi) unless noted). Chosen from
     engineering judgement about the [S]/[E] parameters, not from the real robot's hidden
     distribution. The paper's randomisation never attaches a hand payload (the payload test stays
@@ -75,16 +76,6 @@ class RandomizationConfig:
         if len(d) != 7 or not all(np.isfinite(d)) or min(d) < 0:
             raise ValueError(f"RandomizationConfig.disturbance_torque needs 7 finite values >= 0 N m, got {d}")
         object.__setattr__(self, "disturbance_torque", d)
-
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d) -> "RandomizationConfig":
-        from srcp_jax.configs import check_fields
-
-        check_fields(cls, d)
-        return cls(**d)
 
 
 @flax.struct.dataclass

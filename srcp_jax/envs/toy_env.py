@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srcp_jax import baxter_facts as bf
+from srcp_jax import configs
 from srcp_jax import mdp
 from srcp_jax.envs import common as _common
 
@@ -44,7 +45,7 @@ from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  #
 
 
 @dataclasses.dataclass(frozen=True)
-class ToyDynamicsConfig:
+class ToyDynamicsConfig(configs.Config):
     """Per-joint lag k, feed-forward fraction γ and steady-state offset e_ss = b/k (rad)."""
 
     lag: tuple = (0.55, 0.6, 0.65, 0.6, 0.7, 0.7, 0.75)

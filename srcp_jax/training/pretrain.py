@@ -45,7 +45,7 @@ import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
 import warnings
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +53,7 @@ import numpy as np
 from flax import struct
 
 from srcp_jax import baxter_facts as bf
-from srcp_jax.configs import check_fields
+from srcp_jax import configs
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import ReplayBuffer, Transition, example_transition, replay_init, replay_insert
 
@@ -63,7 +63,7 @@ from srcp_jax.agents.replay import ReplayBuffer, Transition, example_transition,
 
 
 @dataclasses.dataclass(frozen=True)
-class PretrainConfig:
+class PretrainConfig(configs.Config):
     """Data flow of vectorised pretraining (the SAC maths lives in `SACConfig`).
 
     Defaults are for ONE GPU (H100) with the MJX env:
@@ -156,15 +156,6 @@ class PretrainConfig:
         total = self.total_env_steps if total_env_steps is None else total_env_steps
         return -(-int(total) // self.env_steps_per_chunk)
 
-    # -- serialisation ------------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PretrainConfig":
-        check_fields(cls, d)
-        return cls(**dict(d))
-
 
 def mean_episode_steps(env) -> float:
     """Mean number of steps per episode over the env's bank (a trajectory of L points: L - 1)."""
@@ -174,8 +165,7 @@ def mean_episode_steps(env) -> float:
 def resolve_sac_config(sac_cfg: sac.SACConfig, pcfg: PretrainConfig, env) -> sac.SACConfig:
     """The SACConfig actually trained with: `batch_size`, `replay_capacity`, `learning_starts` come
     from the PretrainConfig (SACConfig's data-flow fields are the online loop's), `lr_period_updates`
-    is the PretrainConfig's or derived from the env's mean episode length (see PretrainConfig).
-    SACConfig.utd (an int, the online loop's) is left as it is and unused here."""
+    is the PretrainConfig's or derived from the env's mean episode length (see PretrainConfig)."""
     if sac_cfg.obs_size != env.obs_size or sac_cfg.action_size != env.action_size:
         raise ValueError(
             f"SACConfig obs/action size ({sac_cfg.obs_size}, {sac_cfg.action_size}) does not match the env's "
