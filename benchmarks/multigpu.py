@@ -23,34 +23,25 @@ timed chunk does its full share of updates. Prints a table last.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
+import jax
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from srcp_jax import mdp  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax.envs import physics_steps  # noqa: E402
-from srcp_jax.agents import SACConfig  # noqa: E402
-from srcp_jax.training import distributed as dist  # noqa: E402
-from srcp_jax.training.pretrain import PretrainConfig, Pretrainer  # noqa: E402
-
-from cli_types import positive_int  # noqa: E402  (experiments/cli_types.py)
+from srcp_jax import provenance
+from srcp_jax.agents import SACConfig
+from srcp_jax.cli import positive_int
+from srcp_jax.envs import registry
+from srcp_jax.training import distributed as dist
+from srcp_jax.training.pretrain import PretrainConfig, Pretrainer
 
 
-def env_info_of(kind: str, cache_dir: str) -> dict:
-    info = {"kind": kind, "mdp": mdp.MDPConfig().to_dict()}
+def env_spec_of(kind: str, cache_dir: str) -> registry.EnvSpec:
+    """The benchmark's env: the default bank sizes of its kind, 8 eval trajectories, no
+    randomisation, the physics step 'auto' resolves to."""
     if kind == "toy":
-        info.update(train_trajectories=256, eval_trajectories=8, train_bank_seed=0, eval_bank_seed=1)
-    else:
-        info.update(train_trajectories=1000, eval_trajectories=8, train_run=0, cache_dir=cache_dir,
-                    randomize=False, eval_set="validation", physics_step=physics_steps.default_physics_step())
-    return info
+        return registry.EnvSpec(kind="toy", train_trajectories=256, eval_trajectories=8)
+    return registry.EnvSpec(kind="mjx", train_trajectories=1000, eval_trajectories=8, cache_dir=cache_dir).resolved()
 
 
 def measure(trainer: Pretrainer, chunks: int) -> dict:
@@ -105,10 +96,8 @@ def main(argv=None):
     if not counts:
         ap.error(f"no requested device count fits the {avail} visible device(s)")
 
-    from pretrain import build_envs  # experiments/pretrain.py: the same env construction
-
-    env_info = env_info_of(a.env, a.cache_dir)
-    env, _ = build_envs(env_info)
+    spec = env_spec_of(a.env, a.cache_dir)
+    env, _ = registry.make(spec)
     sac_cfg = SACConfig()
     rows = []
     for k in counts:
@@ -128,7 +117,7 @@ def main(argv=None):
     for r in rows:
         r["efficiency"] = r["env_steps_per_s"] / (r["devices"] / ref["devices"] * ref["env_steps_per_s"])
     cfg = dict(vars(a))
-    res = {**provenance.provenance(cfg, []), "config": cfg, "env": env_info,
+    res = {**provenance.provenance(cfg, []), "config": cfg, "env": spec.to_dict(),
            "note": "weak scaling: envs, batch and replay per device fixed; efficiency vs the smallest sharded count",
            "rows": rows}
     provenance.write_json(a.out, res)

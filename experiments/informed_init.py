@@ -11,20 +11,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import mdp, provenance  # noqa: E402
-from srcp_jax import trajectories as trj  # noqa: E402
-from srcp_jax.agents import sac  # noqa: E402
-from srcp_jax.envs.learned_env import LearnedEnv  # noqa: E402
-from srcp_jax.training import checkpoint as ckpt  # noqa: E402
-from srcp_jax.training import pretrain as pt  # noqa: E402
+from srcp_jax import mdp, provenance
+from srcp_jax.agents import sac
+from srcp_jax.envs import registry
+from srcp_jax.training import checkpoint as ckpt
+from srcp_jax.training import pretrain as pt
 
 
 def main(argv=None):
@@ -44,11 +39,9 @@ def main(argv=None):
     ap.add_argument("--out", default="results/informed_init.json")
     args = ap.parse_args(argv)
     t0 = time.time()
-    train_set = trj.standard_set("train", n=args.train_trajectories, cache_dir=args.cache_dir)
-    eval_set = trj.standard_set("validation", n=args.eval_trajectories, cache_dir=args.cache_dir)
-    mdp_cfg = mdp.MDPConfig()
-    env = LearnedEnv.from_checkpoint(args.model, train_set, mdp_cfg=mdp_cfg)
-    eval_env = LearnedEnv.from_checkpoint(args.model, eval_set, mdp_cfg=mdp_cfg)
+    spec = registry.EnvSpec(kind="learned", model=args.model, train_trajectories=args.train_trajectories,
+                            eval_trajectories=args.eval_trajectories, cache_dir=args.cache_dir, mdp=mdp.MDPConfig())
+    env, eval_env = registry.make(spec)
     pcfg = pt.PretrainConfig(num_envs=args.num_envs, num_seeds=args.seeds, total_env_steps=args.steps,
                              batch_size=args.batch_size, updates_per_iteration=args.updates_per_iteration,
                              learning_starts=5_000, replay_capacity=200_000, eval_every=args.eval_every,
@@ -61,9 +54,7 @@ def main(argv=None):
             print(f"[{time.time() - t0:6.0f} s] env steps {step}: {ev}", flush=True)
 
     res = pt.train(trainer, progress_fn=progress, time_limit_s=args.time_limit_s, start_time=t0)
-    env_info = {"kind": "learned", "model": args.model, "train_trajectories": args.train_trajectories,
-                "eval_trajectories": args.eval_trajectories, "mdp": mdp_cfg.to_dict()}
-    path = ckpt.save(args.checkpoint_dir, res.state, ckpt.configs_of(trainer, env_info), include_replay=False)
+    path = ckpt.save(args.checkpoint_dir, res.state, ckpt.configs_of(trainer, spec), include_replay=False)
     evals = [{"env_steps": s, **{k: np.asarray(v).tolist() for k, v in m.items()}} for s, m in res.evals]
     out = {"checkpoint": str(path), "wallclock_s": res.wallclock_s, "compile_s": res.compile_s,
            "env_steps_per_seed": res.env_steps, "stopped": res.stopped, "evals": evals,

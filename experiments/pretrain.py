@@ -8,6 +8,7 @@ and a JSON summary.
     # GPU, MJX env, 10-minute commands (same command line again resumes from the checkpoint):
     python experiments/pretrain.py --env mjx --seeds 2 --checkpoint-dir ckpt/mjx --resume --time-limit-s 540
 
+The envs are built by srcp_jax.envs.registry.make from an EnvSpec, which the checkpoint stores.
 --env toy: the cheap pure-JAX stand-in (CPU tests and smoke runs only; srcp_jax/envs/toy_env.py).
 --env mjx: the MJX env; train bank = standard_set('train', n, run=--train-run), which is
 generate_trajectories(TrajectoryConfig(), n, seed=TRAIN_SEED_BASE + run); eval bank =
@@ -16,7 +17,7 @@ standard_set('validation') (NEVER the test set).
 --override key=value sets a PretrainConfig ('pretrain.'), SACConfig ('sac.'), MDPConfig ('mdp.') or,
 for --env mjx, RandomizationConfig ('env.') field (a key without prefix: the first of these that has
 it; batch_size, replay_capacity, learning_starts, lr_period_updates are PretrainConfig's, which
-override SACConfig's in pretraining). Values: ints, floats, true/false, none, and comma-separated
+override SACConfig's in pretraining; srcp_jax.cli.apply_pretrain_overrides). Values: ints, floats, true/false, none, and comma-separated
 tuples (e.g. sac.actor_hidden_sizes=128,128, env.payload_kg=0,1.5). env.enabled=true is --randomize.
 
 --resume: continue from the latest checkpoint in --checkpoint-dir if there is one (configs from the
@@ -55,95 +56,20 @@ import sys  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
 from srcp_jax import mdp  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 from srcp_jax.agents import SACConfig  # noqa: E402
+from srcp_jax.cli import apply_pretrain_overrides  # noqa: E402
+from srcp_jax.envs import registry  # noqa: E402
+from srcp_jax.envs.mjx_env import RandomizationConfig  # noqa: E402
 from srcp_jax.training import checkpoint as ckpt  # noqa: E402
 from srcp_jax.training import distributed as dist  # noqa: E402
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, train  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cli_types import apply_overrides as cli_apply_overrides  # noqa: E402
-
-_SHARED = ("batch_size", "replay_capacity", "learning_starts", "lr_period_updates")  # PretrainConfig wins
-
-
-# ------------------------------------------------------------------------------------------------
-# --override parsing
-# ------------------------------------------------------------------------------------------------
-
-
-def apply_overrides(sac_cfg: SACConfig, pcfg: PretrainConfig, overrides: list[str], mdp_cfg=None, env_cfg=None):
-    """(sac_cfg, pcfg, {prefix.key: value}) with the overrides applied, or with mdp_cfg / env_cfg
-    given (MDPConfig, RandomizationConfig) (sac_cfg, pcfg, mdp_cfg, env_cfg, applied); ValueError
-    on bad input. The data-flow fields of `_SHARED` are PretrainConfig's in pretraining."""
-    from srcp_jax.envs.mjx_env import RandomizationConfig
-
-    cfgs = {"pretrain": pcfg, "sac": sac_cfg, "mdp": mdp_cfg or mdp.MDPConfig(), "env": env_cfg or RandomizationConfig()}
-    refuse = {f"sac.{k}": f"in pretraining {k} is PretrainConfig's (use pretrain.{k}=...)" for k in _SHARED}
-    cfgs, applied = cli_apply_overrides(overrides, cfgs, refuse)
-    if mdp_cfg is None and env_cfg is None:
-        bad = [k for k in applied if k.split(".", 1)[0] in ("mdp", "env")]
-        if bad:
-            raise ValueError(f"--override {bad[0]}: not available here")
-        return cfgs["sac"], cfgs["pretrain"], applied
-    return cfgs["sac"], cfgs["pretrain"], cfgs["mdp"], cfgs["env"], applied
-
-
-# ------------------------------------------------------------------------------------------------
-# Envs
-# ------------------------------------------------------------------------------------------------
-
-
-def resolve_physics_step(name) -> str:
-    """The physics step a fresh MJX run records in its env config: 'auto' (or none given) becomes
-    the step it resolves to on this backend, so a checkpoint names the step that trained it."""
-    from srcp_jax.envs import physics_steps
-
-    return physics_steps.resolve_physics_step(name)
-
-
-def _env_cfg(env_info: dict):
-    """The MJX env's RandomizationConfig of an env description (older ones: the `randomize` flag)."""
-    from srcp_jax.envs.mjx_env import RandomizationConfig
-
-    if "randomization" in env_info:
-        return RandomizationConfig.from_dict(env_info["randomization"])
-    return RandomizationConfig(enabled=bool(env_info.get("randomize", False)))
-
-
-def build_envs(env_info: dict):
-    """(train env, eval env) from a JSON-able description (also stored in checkpoints)."""
-    kind = env_info["kind"]
-    mdp_cfg = mdp.MDPConfig.from_dict(env_info["mdp"]) if "mdp" in env_info else mdp.MDPConfig()
-    if kind == "toy":
-        from srcp_jax.envs.toy_env import ToyDynamicsConfig, ToyEnv, toy_bank
-
-        dyn = ToyDynamicsConfig(**env_info.get("toy_dynamics", {}))
-        env = ToyEnv(*toy_bank(env_info["train_trajectories"], env_info["train_bank_seed"]), mdp_cfg=mdp_cfg,
-                     dynamics=dyn)
-        eval_env = ToyEnv(*toy_bank(env_info["eval_trajectories"], env_info["eval_bank_seed"]), mdp_cfg=mdp_cfg,
-                          dynamics=dyn)
-        return env, eval_env
-    if kind == "mjx":
-        from srcp_jax import trajectories as trj
-        from srcp_jax.envs.mjx_env import MJXEnv, RandomizationConfig
-
-        cache = env_info.get("cache_dir")
-        train_set = trj.standard_set("train", n=env_info["train_trajectories"], cache_dir=cache,
-                                     run=env_info.get("train_run", 0))
-        eval_set = trj.standard_set("validation", n=env_info["eval_trajectories"], cache_dir=cache)
-        dr = _env_cfg(env_info)
-        step = env_info.get("physics_step", "lean")  # checkpoints before cd956bb: lean, the default then
-        env = MJXEnv(train_set.q, train_set.qd, train_set.lengths, mdp_cfg=mdp_cfg, randomization=dr,
-                     physics_step=step)
-        # evaluation always on the NOMINAL model (randomisation off), whatever the training env does
-        eval_env = MJXEnv(eval_set.q, eval_set.qd, eval_set.lengths, mdp_cfg=mdp_cfg,
-                          randomization=RandomizationConfig(enabled=False), physics_step=step)
-        return env, eval_env
-    raise ValueError(f"unknown env kind {kind!r}")
+# CPU-sized PretrainConfig defaults for the toy env (overridable)
+TOY_DEFAULTS = dict(num_envs=64, batch_size=256, updates_per_iteration=16, replay_capacity=200_000,
+                    learning_starts=2_000, eval_every=20_000, total_env_steps=100_000, eval_episodes=32,
+                    chunk_iterations=25)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -231,12 +157,20 @@ def read_evals(out: str) -> list[dict]:
         return [json.loads(line) for line in fh if line.strip()]
 
 
+def read_evals(out: str) -> list[dict]:
+    path = os.path.join(out, "evals.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path) as fh:
+        return [json.loads(line) for line in fh if line.strip()]
+
+
 # ------------------------------------------------------------------------------------------------
-# main
+# Arguments and configs
 # ------------------------------------------------------------------------------------------------
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", choices=("toy", "mjx"), default=None, help="default toy (fresh runs)")
     ap.add_argument("--num-envs", type=int, default=None)
@@ -265,7 +199,11 @@ def main(argv=None):
     ap.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0 (jax.distributed)")
     ap.add_argument("--num-processes", type=int, default=None, help="multi-host: number of processes")
     ap.add_argument("--process-id", type=int, default=None, help="multi-host: this process's index")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def check_args(ap, args) -> bool:
+    """Refuse bad flags; join a multi-host run. Returns whether the run is sharded."""
     if args.devices < 0:
         ap.error(f"--devices must be >= 0 (0: all devices), got {args.devices}")
     multihost = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
@@ -275,12 +213,9 @@ def main(argv=None):
         if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
             ap.error(f"--process-id must be in [0, --num-processes={args.num_processes}), got {args.process_id}")
         dist.initialize(args.coordinator, args.num_processes, args.process_id)
-    main_process = dist.is_main_process()
     sharded = args.devices != 1 or all(multihost)
-    if sharded:
-        if args.devices > jax.device_count():
-            ap.error(f"--devices {args.devices}: only {jax.device_count()} device(s) visible")
-
+    if sharded and args.devices > jax.device_count():
+        ap.error(f"--devices {args.devices}: only {jax.device_count()} device(s) visible")
     for name in ("num_envs", "seeds", "steps", "train_trajectories", "eval_trajectories", "checkpoint_every"):
         v = getattr(args, name)
         if v is not None and v <= 0:
@@ -289,80 +224,89 @@ def main(argv=None):
         ap.error("--eval-every must be >= 0")
     if args.resume and not args.checkpoint_dir:
         ap.error("--resume needs --checkpoint-dir")
+    return sharded
 
-    restored_cfgs = None
-    if args.resume and ckpt.latest_step(args.checkpoint_dir) is not None:
-        restored_cfgs = ckpt.read_configs(args.checkpoint_dir)
-    if restored_cfgs is not None:
-        path, sac_cfg, pcfg, mdp_cfg, env_info, meta = restored_cfgs
-        fixed = {"--env": args.env is not None and args.env != env_info.get("kind"),
-                 "--num-envs": args.num_envs is not None and args.num_envs != pcfg.num_envs,
-                 "--seeds": args.seeds is not None and args.seeds != pcfg.num_seeds,
-                 "--seed": args.seed is not None and args.seed != pcfg.seed,
-                 "--physics-step": env_info.get("kind") == "mjx" and args.physics_step not in (None, "auto")
-                                   and args.physics_step != env_info.get("physics_step", "lean")}
-        bad = [k for k, differs in fixed.items() if differs]
-        if bad:
-            ap.error(f"resuming {path}: {', '.join(bad)} differ from the checkpoint's configs")
-        mutable = {}
-        if args.steps is not None:
-            mutable["total_env_steps"] = args.steps
-        if args.eval_every is not None:
-            mutable["eval_every"] = args.eval_every
-        try:
-            _, p2, _, _, applied = apply_overrides(sac_cfg, pcfg, args.override, mdp_cfg, _env_cfg(env_info))
-        except ValueError as e:
-            ap.error(str(e))
-        for k in applied:
-            name = k.split(".", 1)[1]
-            if not k.startswith("pretrain.") or name not in ckpt.RESUME_MUTABLE_FIELDS:
-                ap.error(f"resuming: --override {k} is fixed by the checkpoint (only {ckpt.RESUME_MUTABLE_FIELDS})")
-            mutable[name] = getattr(p2, name)
-        kind = env_info["kind"]
-        print(f"resuming from {path} ({meta['env_steps']} env steps per seed)")
-    else:
-        kind = args.env or "toy"
-        pcfg = PretrainConfig()
-        if kind == "toy":  # CPU-sized defaults for the toy env (overridable)
-            pcfg = dataclasses.replace(pcfg, num_envs=64, batch_size=256, updates_per_iteration=16,
-                                       replay_capacity=200_000, learning_starts=2_000, eval_every=20_000,
-                                       total_env_steps=100_000, eval_episodes=32, chunk_iterations=25)
-        kw = {}
-        for a, f in (("num_envs", "num_envs"), ("seeds", "num_seeds"), ("seed", "seed"), ("steps", "total_env_steps"),
-                     ("eval_every", "eval_every")):
-            if getattr(args, a) is not None:
-                kw[f] = getattr(args, a)
-        try:
-            pcfg = dataclasses.replace(pcfg, **kw)
-            sac_cfg, pcfg, mdp_cfg, env_cfg, applied = apply_overrides(
-                SACConfig(), pcfg, args.override, mdp.MDPConfig(), _env_cfg({"randomize": args.randomize}))
-        except ValueError as e:
-            ap.error(str(e))
-        if kind == "toy" and any(k.startswith("env.") for k in applied):
-            ap.error("env.* overrides (the MJX env's randomisation) apply to --env mjx only")
-        if "sac.action_size" not in applied:  # the policy's action follows the MDP (7 without velocity corrections)
-            sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))
-        n_train = args.train_trajectories or (256 if kind == "toy" else 1000)
-        n_eval = args.eval_trajectories or (32 if kind == "toy" else 100)
-        if pcfg.eval_episodes > n_eval:
-            pcfg = dataclasses.replace(pcfg, eval_episodes=n_eval)
-        env_info = {"kind": kind, "train_trajectories": n_train, "eval_trajectories": n_eval,
-                    "mdp": mdp_cfg.to_dict()}
-        if kind == "toy":
-            env_info.update(train_bank_seed=0, eval_bank_seed=1)
-        else:
-            env_info.update(train_run=args.train_run, cache_dir=args.cache_dir, randomize=env_cfg.enabled,
-                            randomization=env_cfg.to_dict(),
-                            eval_set="validation", physics_step=resolve_physics_step(args.physics_step))
-        mutable = {}
 
-    if args.physics_step is not None and kind != "mjx":
-        ap.error(f"--physics-step applies to --env mjx only, got --env {kind}")
-    out = args.out or f"results/pretrain_{kind}"
-    t0 = time.perf_counter()
-    env, eval_env = build_envs(env_info)
-    env_build_s = time.perf_counter() - t0
+def resumed_configs(ap, args, restored_cfgs):
+    """(EnvSpec, PretrainConfig fields a resume changes) of the checkpoint `restored_cfgs`, after
+    checking that the flags and overrides change only what a resume may change."""
+    path, sac_cfg, pcfg, mdp_cfg, env_info, meta = restored_cfgs
+    try:
+        spec = registry.EnvSpec.from_dict(env_info)
+    except (TypeError, ValueError) as e:
+        ap.error(f"resuming {path}: its env description is not readable: {e}")
+    fixed = {"--env": args.env is not None and args.env != spec.kind,
+             "--num-envs": args.num_envs is not None and args.num_envs != pcfg.num_envs,
+             "--seeds": args.seeds is not None and args.seeds != pcfg.num_seeds,
+             "--seed": args.seed is not None and args.seed != pcfg.seed,
+             "--physics-step": spec.kind == "mjx" and args.physics_step not in (None, "auto")
+                               and args.physics_step != spec.physics_step}
+    bad = [k for k, differs in fixed.items() if differs]
+    if bad:
+        ap.error(f"resuming {path}: {', '.join(bad)} differ from the checkpoint's configs")
+    if args.physics_step is not None and spec.kind != "mjx":
+        ap.error(f"--physics-step applies to --env mjx only, got --env {spec.kind}")
+    mutable = {}
+    if args.steps is not None:
+        mutable["total_env_steps"] = args.steps
+    if args.eval_every is not None:
+        mutable["eval_every"] = args.eval_every
+    try:
+        _, p2, _, _, applied = apply_pretrain_overrides(sac_cfg, pcfg, args.override, mdp_cfg, spec.randomization)
+    except ValueError as e:
+        ap.error(str(e))
+    for k in applied:
+        name = k.split(".", 1)[1]
+        if not k.startswith("pretrain.") or name not in ckpt.RESUME_MUTABLE_FIELDS:
+            ap.error(f"resuming: --override {k} is fixed by the checkpoint (only {ckpt.RESUME_MUTABLE_FIELDS})")
+        mutable[name] = getattr(p2, name)
+    print(f"resuming from {path} ({meta['env_steps']} env steps per seed)")
+    return spec, mutable
+
+
+def fresh_configs(ap, args):
+    """(EnvSpec with its physics step resolved, SACConfig, PretrainConfig, applied overrides) of a
+    fresh run."""
+    kind = args.env or "toy"
+    if kind != "mjx":
+        for flag, given in (("--physics-step", args.physics_step is not None), ("--randomize", args.randomize)):
+            if given:
+                ap.error(f"{flag} applies to --env mjx only, got --env {kind}")
+    pcfg = PretrainConfig()
+    if kind == "toy":
+        pcfg = dataclasses.replace(pcfg, **TOY_DEFAULTS)
+    kw = {}
+    for a, f in (("num_envs", "num_envs"), ("seeds", "num_seeds"), ("seed", "seed"), ("steps", "total_env_steps"),
+                 ("eval_every", "eval_every")):
+        if getattr(args, a) is not None:
+            kw[f] = getattr(args, a)
+    try:
+        pcfg = dataclasses.replace(pcfg, **kw)
+        sac_cfg, pcfg, mdp_cfg, env_cfg, applied = apply_pretrain_overrides(
+            SACConfig(), pcfg, args.override, mdp.MDPConfig(), RandomizationConfig(enabled=args.randomize))
+    except ValueError as e:
+        ap.error(str(e))
+    if kind != "mjx" and any(k.startswith("env.") for k in applied):
+        ap.error("env.* overrides (the MJX env's randomisation) apply to --env mjx only")
+    if "sac.action_size" not in applied:  # the policy's action follows the MDP (7 without velocity corrections)
+        sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))
+    n_train, n_eval = registry.DEFAULT_TRAJECTORIES[kind]
+    n_train, n_eval = args.train_trajectories or n_train, args.eval_trajectories or n_eval
+    if pcfg.eval_episodes > n_eval:
+        pcfg = dataclasses.replace(pcfg, eval_episodes=n_eval)
+    spec = registry.EnvSpec(kind=kind, train_trajectories=n_train, eval_trajectories=n_eval, mdp=mdp_cfg)
     if kind == "mjx":
+        spec = dataclasses.replace(spec, train_run=args.train_run, cache_dir=args.cache_dir, randomization=env_cfg,
+                                   physics_step=args.physics_step or "auto")
+    return spec.resolved(), sac_cfg, pcfg, applied
+
+
+def make_trainer(ap, args, spec, sac_cfg, pcfg, restored_cfgs, mutable, sharded):
+    """(trainer, state to continue from or None, env build seconds)."""
+    t0 = time.perf_counter()
+    env, eval_env = registry.make(spec)
+    env_build_s = time.perf_counter() - t0
+    if spec.kind == "mjx":
         print(f"MJX env: physics step {env.physics_step!r} on {jax.default_backend()}")
     trainer_cls, trainer_kwargs = Pretrainer, {}
     if sharded:
@@ -372,14 +316,15 @@ def main(argv=None):
             dist.check_divisible(pcfg if restored_cfgs is None else restored_cfgs[2], trainer_kwargs["mesh"].size)
         except ValueError as e:
             ap.error(str(e))
-    if restored_cfgs is not None:
-        trainer = ckpt.trainer_for(restored_cfgs, env, eval_env, trainer_cls=trainer_cls,
-                                   trainer_kwargs=trainer_kwargs, **mutable)
-        restored = ckpt.restore(args.checkpoint_dir, trainer=trainer)
-        state = trainer.shard(restored.state) if sharded else restored.state
-    else:
-        trainer = trainer_cls(env, sac_cfg, pcfg, eval_env, **trainer_kwargs)
-        state = None
+    if restored_cfgs is None:
+        return trainer_cls(env, sac_cfg, pcfg, eval_env, **trainer_kwargs), None, env_build_s
+    trainer = ckpt.trainer_for(restored_cfgs, env, eval_env, trainer_cls=trainer_cls, trainer_kwargs=trainer_kwargs,
+                               **mutable)
+    restored = ckpt.restore(args.checkpoint_dir, trainer=trainer)
+    return trainer, (trainer.shard(restored.state) if sharded else restored.state), env_build_s
+
+
+def describe(trainer, kind: str, sharded: bool) -> None:
     pcfg = trainer.pcfg
     print(f"env {kind}: {pcfg.num_envs} envs x {pcfg.num_seeds} seeds, {pcfg.total_env_steps} steps/seed, "
           f"batch {pcfg.batch_size}, {pcfg.updates_per_iteration} updates/iteration (utd {pcfg.utd:.4g}, each "
@@ -391,10 +336,88 @@ def main(argv=None):
               "(0% CPU, first chunk never returns) at 128 envs in every try; 1 seed per process runs. "
               "See benchmarks/README.md ('XLA:CPU deadlock').", file=sys.stderr)
 
+
+# ------------------------------------------------------------------------------------------------
+# Summary
+# ------------------------------------------------------------------------------------------------
+
+
+def write_summary(out, res, trainer, spec, configs, start_steps, env_build_s, restored_cfgs, overrides) -> dict:
+    pcfg, seeds = trainer.pcfg, trainer.seeds()
+    evals = read_evals(out)
+    final = res.evals[-1][1] if res.evals else None
+    curve = [{"env_steps": e["env_steps"],
+              "joint_err_sum_1e2rad": e["per_seed"]["eval/joint_err_sum_1e2rad"],
+              "improvement_x": e["per_seed"]["eval/improvement_x"],
+              "reward": e["per_seed"]["eval/reward"]} for e in evals]
+    summary = {
+        "env": spec.kind,
+        "stopped": res.stopped,
+        "env_steps_per_seed": res.env_steps,
+        "total_env_steps_per_seed": pcfg.total_env_steps,
+        "wallclock_s": time.perf_counter() - _T_START,
+        "compile_s": res.compile_s,
+        "compile_breakdown_s": dict(trainer.compile_s),
+        "env_build_s": env_build_s,
+        "train_loop_s": res.wallclock_s,
+        "chunks_this_invocation": res.chunks,
+        "env_steps_per_s_per_seed": (res.env_steps - start_steps) / max(res.wallclock_s - res.compile_s, 1e-9),
+        "resumed_from": None if restored_cfgs is None else str(restored_cfgs[0]),
+        "seeds": seeds,
+        "final_eval": None if final is None else {k: np.asarray(v).tolist() for k, v in final.items()},
+        "improvement_x_per_seed": None if final is None else np.asarray(final["eval/improvement_x"]).tolist(),
+        "baseline": res.baseline,
+        "learning_curve": curve,
+        "configs": {"sac": trainer.sac_cfg.to_dict(), "pretrain": pcfg.to_dict(), "env": spec.to_dict()},
+        "derived": {"utd": pcfg.utd, "replay_ratio_samples": pcfg.replay_ratio_samples,
+                    "lr_period_updates": trainer.sac_cfg.lr_period_updates,
+                    "first_update_iteration": trainer.first_update_iteration},
+        "overrides": dict(overrides),
+        **provenance.provenance(configs_json(configs), seeds),
+    }
+    path = os.path.join(out, "summary.json")
+    provenance.write_json(path, summary)
+    if final is not None:
+        imp = np.asarray(final["eval/improvement_x"]).tolist()
+        print(f"final eval @ {res.evals[-1][0]}: joint err Σ {np.asarray(final['eval/joint_err_sum_1e2rad']).tolist()} "
+              f"e-2 rad vs baseline {res.baseline['joint_err_sum_1e2rad']:.3f}; improvement_x {imp}")
+    print(f"stopped: {res.stopped} at {res.env_steps} env steps/seed; wallclock {summary['wallclock_s']:.1f} s "
+          f"(compile {res.compile_s:.1f} s); wrote {path}")
+    return summary
+
+
+def configs_json(configs: dict) -> dict:
+    return {k: (v.to_dict() if hasattr(v, "to_dict") else v) for k, v in configs.items()}
+
+
+# ------------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    sharded = check_args(ap, args)
+    main_process = dist.is_main_process()
+    restored_cfgs = None
+    if args.resume and ckpt.latest_step(args.checkpoint_dir) is not None:
+        restored_cfgs = ckpt.read_configs(args.checkpoint_dir)
+    if restored_cfgs is not None:
+        spec, mutable = resumed_configs(ap, args, restored_cfgs)
+        sac_cfg, pcfg, applied = restored_cfgs[1], restored_cfgs[2], {}
+    else:
+        spec, sac_cfg, pcfg, applied = fresh_configs(ap, args)
+        mutable = {}
+    out = args.out or f"results/pretrain_{spec.kind}"
+    trainer, state, env_build_s = make_trainer(ap, args, spec, sac_cfg, pcfg, restored_cfgs, mutable, sharded)
+    describe(trainer, spec.kind, sharded)
+
     seeds = trainer.seeds()
     start_steps = 0 if state is None else trainer.env_steps(state)
-    logger = Logger(out, seeds, pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm) if main_process else None
-    configs = ckpt.configs_of(trainer, env_info)
+    logger = (Logger(out, seeds, trainer.pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm)
+              if main_process else None)
+    configs = ckpt.configs_of(trainer, spec)
 
     def checkpoint_fn(st, steps):
         if sharded:  # every process takes part in the gather; process 0 writes
@@ -412,51 +435,8 @@ def main(argv=None):
             logger.close()
     if not main_process:
         return None
-
-    evals = read_evals(out)
-    final = res.evals[-1][1] if res.evals else None
-    curve = [{"env_steps": e["env_steps"],
-              "joint_err_sum_1e2rad": e["per_seed"]["eval/joint_err_sum_1e2rad"],
-              "improvement_x": e["per_seed"]["eval/improvement_x"],
-              "reward": e["per_seed"]["eval/reward"]} for e in evals]
-    summary = {
-        "env": kind,
-        "stopped": res.stopped,
-        "env_steps_per_seed": res.env_steps,
-        "total_env_steps_per_seed": pcfg.total_env_steps,
-        "wallclock_s": time.perf_counter() - _T_START,
-        "compile_s": res.compile_s,
-        "compile_breakdown_s": dict(trainer.compile_s),
-        "env_build_s": env_build_s,
-        "train_loop_s": res.wallclock_s,
-        "chunks_this_invocation": res.chunks,
-        "env_steps_per_s_per_seed": (res.env_steps - start_steps) / max(res.wallclock_s - res.compile_s, 1e-9),
-        "resumed_from": None if restored_cfgs is None else str(restored_cfgs[0]),
-        "seeds": seeds,
-        "final_eval": None if final is None else {k: np.asarray(v).tolist() for k, v in final.items()},
-        "improvement_x_per_seed": None if final is None else np.asarray(final["eval/improvement_x"]).tolist(),
-        "baseline": res.baseline,
-        "learning_curve": curve,
-        "configs": {"sac": trainer.sac_cfg.to_dict(), "pretrain": pcfg.to_dict(), "env": env_info},
-        "derived": {"utd": pcfg.utd, "replay_ratio_samples": pcfg.replay_ratio_samples,
-                    "lr_period_updates": trainer.sac_cfg.lr_period_updates,
-                    "first_update_iteration": trainer.first_update_iteration},
-        "overrides": {k: v for k, v in applied.items()} if restored_cfgs is None else mutable,
-        **provenance.provenance(configs_json(configs), seeds),
-    }
-    path = os.path.join(out, "summary.json")
-    provenance.write_json(path, summary)
-    if final is not None:
-        imp = np.asarray(final["eval/improvement_x"]).tolist()
-        print(f"final eval @ {res.evals[-1][0]}: joint err Σ {np.asarray(final['eval/joint_err_sum_1e2rad']).tolist()} "
-              f"e-2 rad vs baseline {res.baseline['joint_err_sum_1e2rad']:.3f}; improvement_x {imp}")
-    print(f"stopped: {res.stopped} at {res.env_steps} env steps/seed; wallclock {summary['wallclock_s']:.1f} s "
-          f"(compile {res.compile_s:.1f} s); wrote {path}")
-    return summary
-
-
-def configs_json(configs: dict) -> dict:
-    return {k: (v.to_dict() if hasattr(v, "to_dict") else v) for k, v in configs.items()}
+    return write_summary(out, res, trainer, spec, configs, start_steps, env_build_s, restored_cfgs,
+                         applied if restored_cfgs is None else mutable)
 
 
 if __name__ == "__main__":

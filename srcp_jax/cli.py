@@ -110,3 +110,31 @@ def apply_overrides(pairs, cfgs: dict, refuse: dict | None = None):
             raise ValueError(f"--override {key}={value}: {e}") from None
         applied[f"{p}.{name}"] = v
     return out, applied
+
+
+# Fields that pretraining takes from PretrainConfig, not from SACConfig (the data flow of the
+# vectorised loop; `training.pretrain.resolve_sac_config` copies them into the trained SACConfig).
+PRETRAIN_SHARED_FIELDS = ("batch_size", "replay_capacity", "learning_starts", "lr_period_updates")
+
+
+def apply_pretrain_overrides(sac_cfg, pcfg, overrides, mdp_cfg=None, env_cfg=None):
+    """`--override` for pretraining (`apply_overrides` with the prefixes pretrain., sac. and, when
+    `mdp_cfg` / `env_cfg` (MDPConfig, RandomizationConfig) are given, mdp. and env.).
+    Returns (sac_cfg, pcfg, applied), or with mdp_cfg / env_cfg given (sac_cfg, pcfg, mdp_cfg,
+    env_cfg, applied); ValueError on bad input. `sac.` keys of PRETRAIN_SHARED_FIELDS are refused:
+    in pretraining they are PretrainConfig's."""
+    full = mdp_cfg is not None or env_cfg is not None
+    if full and (mdp_cfg is None or env_cfg is None):
+        raise TypeError("apply_pretrain_overrides: give both mdp_cfg and env_cfg, or neither")
+    cfgs = {"pretrain": pcfg, "sac": sac_cfg}
+    if full:
+        cfgs.update(mdp=mdp_cfg, env=env_cfg)
+    refuse = {f"sac.{k}": f"in pretraining {k} is PretrainConfig's (use pretrain.{k}=...)"
+              for k in PRETRAIN_SHARED_FIELDS}
+    bad = [o for o in overrides if o.split("=", 1)[0].strip().split(".", 1)[0] in ("mdp", "env")]
+    if bad and not full:
+        raise ValueError(f"--override {bad[0].split('=', 1)[0].strip()}: not available here")
+    cfgs, applied = apply_overrides(overrides, cfgs, refuse)
+    if full:
+        return cfgs["sac"], cfgs["pretrain"], cfgs["mdp"], cfgs["env"], applied
+    return cfgs["sac"], cfgs["pretrain"], applied

@@ -82,12 +82,15 @@ def pytest_unconfigure(config):
         shutil.rmtree(_CACHE_CREATED, ignore_errors=True)
 
 
-# The longest files (measured with --durations on a 2-core machine) are collected first, so that
-# with `-n 2 --dist loadfile` neither worker is left with a long file at the end; the rest keep
-# pytest's order. test_distributed.py first: its four subprocesses use both cores anyway.
-_LONGEST_FIRST = ("test_distributed.py", "test_agent.py", "test_online.py", "test_pretrain.py",
-                  "test_coarse_sim.py", "test_tree_step.py", "test_mjx_env.py", "test_checkpoint.py",
-                  "test_reproduce.py", "test_lean_step.py")
+# The longest files (measured with --durations, one file at a time, on a loaded 2-core machine) are
+# collected first, so that with `-n 2 --dist loadfile` neither worker is left with a long file at the
+# end; the rest keep pytest's order. test_distributed.py first: its four subprocesses use both cores
+# anyway. The order holds within the fast lane (`-m "not slow"`) too: deselection keeps it.
+_LONGEST_FIRST = ("test_distributed.py", "test_pretrain.py", "test_tree_step.py", "test_agent.py",
+                  "test_online.py", "test_reproduce.py", "test_cli_errors.py", "test_coarse_sim.py",
+                  "test_mjx_env.py", "test_checkpoint.py", "test_trajectories.py", "test_probe.py",
+                  "test_options.py", "test_replay.py", "test_lean_step.py", "test_kinematics.py",
+                  "test_notebooks.py")
 
 
 def pytest_collection_modifyitems(config, items):

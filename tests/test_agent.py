@@ -122,6 +122,7 @@ def beta_sampler():
     return jax.jit(lambda k, a, b: D.sample_beta(k, a, b))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", range(len(SAMPLE_CASES)))
 def test_samples_match_scipy(beta_sampler, case):
     al, be = SAMPLE_CASES[case]
@@ -134,6 +135,7 @@ def test_samples_match_scipy(beta_sampler, case):
     assert abs(x.var() - var) < 5 * np.sqrt((m4 - var**2) / N_SAMPLES)
 
 
+@pytest.mark.slow
 def test_tiny_shapes_in_log_space(beta_sampler):
     """Shapes down to 1e-4: log G matches P(log G <= t) = P(a, e^t) (its small-z limit below e^-20)."""
     g = jax.jit(lambda k, a: D.sample_log_gamma(k, a))
@@ -152,6 +154,7 @@ def test_tiny_shapes_in_log_space(beta_sampler):
     assert abs(x.mean() - 0.5) < 5 * 0.5 / np.sqrt(N_SAMPLES)
 
 
+@pytest.mark.slow
 def test_sampler_under_vmap_and_typed_keys():
     @jax.jit
     def run(keys, typed_key):
@@ -186,6 +189,7 @@ def _gamma_quantile(a, n):
     return np.where(n > 0, special.gammainccinv(a, stats.norm.sf(n)), special.gammaincinv(a, stats.norm.cdf(n)))
 
 
+@pytest.mark.slow
 def test_gamma_implicit_gradient_pointwise():
     r = np.random.default_rng(0)
     a = np.concatenate([1.0 + r.exponential(3.0, 6000), 1.0 + r.uniform(0, 0.3, 2000), r.uniform(20, 500, 1000)])
@@ -247,6 +251,7 @@ def per_sample_grads():
     return grads
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", range(len(GRAD_CASES)))
 def test_expected_gradient_matches_references(per_sample_grads, case):
     al, be = GRAD_CASES[case]
@@ -265,6 +270,7 @@ def test_expected_gradient_matches_references(per_sample_grads, case):
             assert np.all(np.abs(est - ref) <= tol), (name, est, ref, tol)
 
 
+@pytest.mark.slow
 def test_log_prob_finite_at_bounds_and_tiny_params(per_sample_grads):
     params = jnp.asarray([1e-4, 1e-3, 0.5, 1.0, 10.0], jnp.float32)
     a, b = [g.ravel() for g in jnp.meshgrid(params, params)]
@@ -283,6 +289,7 @@ def test_log_prob_finite_at_bounds_and_tiny_params(per_sample_grads):
     assert float(jnp.min(u)) == eps and float(jnp.max(u)) == np.float32(1) - eps
 
 
+@pytest.mark.slow
 def test_expected_gradient_matches_jax_random_beta(per_sample_grads):
     """Our implicit gradient against jax.random.beta's pathwise gradient, f(x) = log(0.2 + x)."""
     n = 30_000
@@ -366,6 +373,7 @@ def paper_agent():
     return sac.create_agent(jax.random.PRNGKey(0), sac.SACConfig())
 
 
+@pytest.mark.slow
 def test_critic_loss_truncation_bootstraps_termination_does_not(paper_agent):
     cfg, ag = paper_agent.cfg, paper_agent
     batch = random_batch(1, cfg.batch_size, cfg.obs_size, cfg.action_size)
@@ -389,6 +397,7 @@ def paper_update(paper_agent):
     return agent, batch, new_agent, metrics
 
 
+@pytest.mark.slow
 def test_update_runs_changes_params_metrics_finite(paper_update):
     agent, batch, new_agent, metrics = paper_update
     chex.assert_trees_all_equal_shapes(agent, new_agent)
@@ -406,6 +415,7 @@ def test_update_runs_changes_params_metrics_finite(paper_update):
     assert abs(float(metrics["entropy"]) - 14 * stats.beta(5, 5).entropy()) < 2.0
 
 
+@pytest.mark.slow
 def test_update_deterministic_under_seed(paper_update):
     agent, batch, new_agent, metrics = paper_update
     n_compiled = sac.update._cache_size()
@@ -417,6 +427,7 @@ def test_update_deterministic_under_seed(paper_update):
     assert sac.update._cache_size() == n_compiled  # same config and dtypes: no recompilation
 
 
+@pytest.mark.slow
 def test_target_update_exactly_every_1000_updates(paper_agent):
     agent = paper_agent
     assert agent.cfg.target_update_period == 1000
@@ -436,6 +447,7 @@ def test_target_update_exactly_every_1000_updates(paper_agent):
     assert [i + 1 for i, f in enumerate(flags) if f] == [1000]
 
 
+@pytest.mark.slow
 def test_update_many_matches_sequential_updates(paper_agent):
     cfg = paper_agent.cfg
     batches = random_batch(7, cfg.batch_size, cfg.obs_size, cfg.action_size, lead=(2,))
@@ -448,6 +460,7 @@ def test_update_many_matches_sequential_updates(paper_agent):
     np.testing.assert_allclose(float(metrics["critic_loss"][-1]), float(m["critic_loss"]), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_update_from_replay_and_vmap_over_seeds(paper_agent):
     """Minibatches drawn inside the scan; multi-seed training vmaps agents and buffers over seeds
     (checked by tracing, `jax.eval_shape`: a vmapped compile costs ~10 s on this CPU)."""
@@ -471,6 +484,7 @@ def test_update_from_replay_and_vmap_over_seeds(paper_agent):
     assert agents.actor_params["Dense_0"]["kernel"].shape == (3, cfg.obs_size, 80)
 
 
+@pytest.mark.slow
 def test_tanh_gaussian_update_runs():
     cfg = sac.SACConfig(**SMALL, policy="tanh_gaussian")
     agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
@@ -478,6 +492,7 @@ def test_tanh_gaussian_update_runs():
     assert all(np.isfinite(float(v)) for v in metrics.values())
 
 
+@pytest.mark.slow
 def test_act_sample_and_mode(paper_agent):
     cfg, ag = paper_agent.cfg, paper_agent
     obs = jnp.asarray(np.random.default_rng(0).standard_normal((5, cfg.obs_size)), jnp.float32)
@@ -508,6 +523,7 @@ def test_act_sample_and_mode(paper_agent):
     assert n_params == (112 * 80 + 80) + (80 * 80 + 80) + (80 * 28 + 28)  # the paper's 112-80-80-28
 
 
+@pytest.mark.slow
 def test_agent_checkpoint_roundtrip(tmp_path, paper_agent):
     import orbax.checkpoint as ocp
 

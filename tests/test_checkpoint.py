@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import runpy
 import shutil
 
 import jax
@@ -22,6 +23,11 @@ from srcp_jax.training import checkpoint as ck
 
 PCFG = PretrainConfig(num_envs=8, num_seeds=2, total_env_steps=320, updates_per_iteration=2, batch_size=32,
                       learning_starts=40, replay_capacity=1000, eval_every=0, eval_episodes=4, chunk_iterations=10)
+
+
+def _script(name: str) -> dict:
+    """An experiments/ script's functions, run from its file (scripts are entry points, not modules)."""
+    return runpy.run_path(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", name))
 
 
 def leaves_equal(a, b):
@@ -57,6 +63,7 @@ def saved(tmp_path, trainer, trained):
     return d, p
 
 
+@pytest.mark.slow
 def test_round_trip(saved, trainer, trained, env):
     d, p = saved
     assert p.name == ck.step_name(2 * 10 * 8) and (d / "latest").read_text().strip() == p.name
@@ -80,6 +87,7 @@ def test_round_trip(saved, trainer, trained, env):
     assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(r.state))
 
 
+@pytest.mark.slow
 def test_agent_only_restore_without_training_script(saved, trained, env):
     d, _ = saved
     r = ck.restore(d)  # configs.json alone rebuilds the agent
@@ -95,6 +103,7 @@ def test_agent_only_restore_without_training_script(saved, trained, env):
     assert leaves_equal(r2.state, trained)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path, trainer, trained):
     # uninterrupted: two more chunks from `trained` (a restored copy, since chunks donate their input)
     d = tmp_path / "c"
@@ -119,6 +128,7 @@ def test_resume_equals_uninterrupted(tmp_path, trainer, trained):
     assert trainer.trace_counts["train_chunk"] == 1
 
 
+@pytest.mark.slow
 def test_without_replay(tmp_path, trainer, trained):
     d = tmp_path / "noreplay"
     p = ck.save(d, trained, ck.configs_of(trainer), include_replay=False)
@@ -136,6 +146,7 @@ def test_without_replay(tmp_path, trainer, trained):
     assert np.asarray(m["train/num_updates"]).tolist() == [20.0, 20.0]
 
 
+@pytest.mark.slow
 def test_atomic_keep_and_steps(tmp_path, trainer, trained, monkeypatch):
     d = tmp_path / "atomic"
     cfgs = ck.configs_of(trainer)
@@ -164,6 +175,7 @@ def test_atomic_keep_and_steps(tmp_path, trainer, trained, monkeypatch):
     assert ck.latest_step(d).name == ck.step_name(500)
 
 
+@pytest.mark.slow
 def test_corrupt_and_missing(saved, tmp_path, trainer):
     d, p = saved
     with pytest.raises(ck.CheckpointError, match=str(tmp_path / "nowhere")):
@@ -192,6 +204,7 @@ def test_corrupt_and_missing(saved, tmp_path, trainer):
         ck.restore(d)
 
 
+@pytest.mark.slow
 def test_edited_configs_detected(saved):
     d, p = saved
     cj = json.loads((p / "configs.json").read_text())
@@ -201,6 +214,7 @@ def test_edited_configs_detected(saved):
         ck.restore(d)
 
 
+@pytest.mark.slow
 def test_mdp_mismatch(saved, env):
     d, _ = saved
     other = ToyEnv(np.asarray(env.bank_q), np.asarray(env.bank_qd), np.asarray(env.bank_len),
@@ -211,6 +225,7 @@ def test_mdp_mismatch(saved, env):
         ck.load_agent(d, mdp_cfg=other.mdp_cfg)
 
 
+@pytest.mark.slow
 def test_trainer_mismatch(saved, env):
     d, _ = saved
     import dataclasses
@@ -234,6 +249,7 @@ def _sched_counts(opt_state):
     return [int(s.count) for s in jax.tree.leaves(opt_state, is_leaf=ck._is_sched) if ck._is_sched(s)]
 
 
+@pytest.mark.slow
 def test_handoff_semantics(trained):
     pre = select_seed(trained.agent, 0)
     n = int(pre.step)
@@ -289,6 +305,7 @@ def test_handoff_semantics(trained):
     np.testing.assert_array_equal(host.data["obs"], np.asarray(buf.data.obs))
 
 
+@pytest.mark.slow
 def test_saved_leaves_are_plain_numpy(saved):
     """Portability: the orbax trees hold plain numpy arrays (no shardings / device types), raw
     uint32 keys; meta records the writer's jax version and backend."""
@@ -311,19 +328,15 @@ def test_zero_size_leaves_round_trip(tmp_path):
     assert back["empty"].shape == (0, 4) and leaves_equal(back, tree)
 
 
+@pytest.mark.slow
 def test_export_agents_to_small_online_checkpoints(saved, trained, tmp_path):
     """experiments/export_agents.py: each seed's agent as an online-format checkpoint that the
     driver policy and the online loop load; its actor equals the pretrained seed's."""
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
-    import export_agents
-
     from srcp_jax import policy
     from srcp_jax.training import online
 
     d, _ = saved
-    export_agents.main(["--checkpoint", str(d), "--out", str(tmp_path / "agents")])
+    _script("export_agents.py")["main"](["--checkpoint", str(d), "--out", str(tmp_path / "agents")])
     for i in range(2):
         st = online.load_checkpoint(tmp_path / "agents" / f"seed{i}")
         assert leaves_equal(st.agent.actor_params, select_seed(trained.agent, i).actor_params)
@@ -334,21 +347,16 @@ def test_export_agents_to_small_online_checkpoints(saved, trained, tmp_path):
     assert corr.mdp_cfg == st.mdp_cfg
 
 
+@pytest.mark.slow
 def test_evaluate_cli_with_policy_runs_baseline_and_srcp(saved, tmp_path):
     """experiments/evaluate.py --policy: the baseline and the corrected controller on the same robot
     and trajectory, both in the JSON (the zero-shot Table I/II needs the pair)."""
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
-    import evaluate
-    import export_agents
-
     from srcp_jax import trajectories as trj
 
     d, _ = saved
-    export_agents.main(["--checkpoint", str(d), "--out", str(tmp_path / "agents")])
+    _script("export_agents.py")["main"](["--checkpoint", str(d), "--out", str(tmp_path / "agents")])
     path = trj.generate_trajectories(trj.TrajectoryConfig(), 1, seed=7).save(tmp_path / "one.npz")
-    out = evaluate.main(["--policy", str(tmp_path / "agents" / "seed1" / "ckpt"), "--trajectories", str(path),
+    out = _script("evaluate.py")["main"](["--policy", str(tmp_path / "agents" / "seed1" / "ckpt"), "--trajectories", str(path),
                          "--payload", "0", "--out", str(tmp_path / "eval")])
     names = [e["controller"] for e in out["entries"]]
     assert names == ["id", "id+SRCP"]

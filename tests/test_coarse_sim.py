@@ -100,6 +100,7 @@ def fitted():
     return cs.fit(X, Y, Xv, Yv, cfg), (Xv, Yv)
 
 
+@pytest.mark.slow
 def test_fit_reduces_validation_loss(fitted):
     (model, hist), (Xv, Yv) = fitted
     assert hist["best_val_loss"] < 0.5 * hist["initial_val_loss"]
@@ -108,6 +109,7 @@ def test_fit_reduces_validation_loss(fitted):
     assert m["q_mean_rad"] < m["hold_baseline"]["q_mean_rad"]
 
 
+@pytest.mark.slow
 def test_delta_model_is_identity_ish_at_init():
     # Δ-prediction: an untrained net predicts the mean change, so p_o(t+1) ≈ p_o(t) for tiny Δ
     X, Y = _synthetic(4)
@@ -117,6 +119,7 @@ def test_delta_model_is_identity_ish_at_init():
     assert np.max(np.abs(pred - X[:, :14])) < 0.01
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_and_errors(fitted, tmp_path):
     (model, _), (Xv, _) = fitted
     cs.save(model, tmp_path / "m", {"note": "x"})
@@ -131,6 +134,7 @@ def test_checkpoint_round_trip_and_errors(fitted, tmp_path):
         cs.load(tmp_path / "nothing")
 
 
+@pytest.mark.slow
 def test_open_loop_rmse(refs):
     ds = dd.record(lambda: rr.RealRobot(hidden_seed=0), refs, 2, 0.5, 0)
     X, Y = dd.transitions(ds)
@@ -150,6 +154,7 @@ def env(fitted, refs):
     return LearnedEnv.from_trajectory_set(model, refs)
 
 
+@pytest.mark.slow
 def test_learned_env_shapes_reward_truncation(env):
     u0 = jnp.full((14,), 0.5, jnp.float32)
     step = jax.jit(env.step)
@@ -172,6 +177,7 @@ def test_learned_env_shapes_reward_truncation(env):
     assert fin.obs.shape == (8, 112) and cont.reward.shape == (8,)
 
 
+@pytest.mark.slow
 def test_learned_env_path_abort(fitted, refs):
     (model, _), _ = fitted
     e = LearnedEnv.from_trajectory_set(model, refs, path_tolerance=1e-6)
@@ -179,6 +185,7 @@ def test_learned_env_path_abort(fitted, refs):
     assert bool(s.terminal) and int(s.metrics["abort_reason"]) == ABORT_PATH
 
 
+@pytest.mark.slow
 def test_pretrain_runs_on_learned_env(env):
     from srcp_jax.agents import SACConfig
     from srcp_jax.training import PretrainConfig, Pretrainer, train
@@ -193,11 +200,8 @@ def test_pretrain_runs_on_learned_env(env):
 
 def test_ou_actions_are_the_recorders_corrections_and_datasets_compare(refs):
     """dynamics_data.ou_actions reproduces record_one's corrections (the env recorder relies on it);
-    experiments/compare_dynamics_data.compare: zero gap for identical data, a positive per-joint gap
+    dynamics_data.compare (experiments/compare_dynamics_data.py): zero gap for identical data, a positive per-joint gap
     between two robots under identical commands, and a clear error when the corrections differ."""
-    import importlib.util
-    import os
-
     a = dd.record(lambda: rr.RealRobot(hidden_seed=0), refs, 2, 1.0, 3)
     b = dd.record(lambda: rr.RealRobot(hidden_seed=1), refs, 2, 1.0, 3)
     for i in range(2):
@@ -205,14 +209,9 @@ def test_ou_actions_are_the_recorders_corrections_and_datasets_compare(refs):
         u, amp, tau = dd.ou_actions(L, 1.0, 3, i)
         np.testing.assert_array_equal(a.extras["u"][i, :L], u)
         assert amp == a.extras["amplitude"][i] and tau == a.extras["tau"][i]
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments",
-                        "compare_dynamics_data.py")
-    spec = importlib.util.spec_from_file_location("compare_dynamics_data", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    same = mod.compare(a, a)
+    same = dd.compare(a, a)
     assert same["n_trajectories"] == 2 and max(same["q_rms_1e-3rad"]) == 0.0
-    gap = mod.compare(a, b)
+    gap = dd.compare(a, b)
     assert len(gap["q_rms_1e-3rad"]) == 7 and min(gap["q_rms_1e-3rad"]) > 0.0
     assert gap["points"] == int(refs.lengths[:2].sum())
     # a trajectory aborted in one dataset (u padded with 0.5 after it) is compared up to the abort
@@ -221,8 +220,8 @@ def test_ou_actions_are_the_recorders_corrections_and_datasets_compare(refs):
     cut = copy.deepcopy(b)
     cut.extras["n_reached"][1] = 5
     cut.extras["u"][1, 4:] = 0.5
-    part = mod.compare(a, cut)
+    part = dd.compare(a, cut)
     assert part["points"] == int(refs.lengths[0]) + 5
     other = dd.record(lambda: rr.RealRobot(hidden_seed=0), refs, 2, 1.0, 4)
     with pytest.raises(ValueError, match="random corrections differ"):
-        mod.compare(a, other)
+        dd.compare(a, other)

@@ -75,6 +75,7 @@ def _compare(a: dict, b: dict, atol=1e-5, rtol=1e-5):
         np.testing.assert_allclose(b[k], a[k], atol=atol, rtol=rtol, err_msg=k)
 
 
+@pytest.mark.slow
 def test_sharded_equals_single_device(runs):
     s, p = runs["single"], runs["sharded"]
     assert int(s["devices"]) == 1 and int(p["devices"]) == 4
@@ -86,6 +87,7 @@ def test_sharded_equals_single_device(runs):
     assert np.isfinite(p["e:eval/improvement_x"]).all()
 
 
+@pytest.mark.slow
 def test_two_processes_agree_with_each_other_and_single(runs):
     a, b = runs["mh0"], runs["mh1"]
     assert int(a["processes"]) == 2 and int(a["devices"]) == 4
@@ -94,6 +96,7 @@ def test_two_processes_agree_with_each_other_and_single(runs):
     _compare(runs["single"], a)
 
 
+@pytest.mark.slow
 def test_replay_is_never_gathered(runs):
     p = runs["sharded"]
     assert 0 < int(p["max_all_gather_elems"]) < int(p["replay_obs_elems"]) // 4

@@ -86,6 +86,7 @@ def test_float64_path():
         np.testing.assert_allclose(p, (0.6339, 0.8289, 0.2194), atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tool_offset", [0.0, bf.GRIPPER_TOOL_OFFSET])
 def test_jacobian_matches_finite_differences(tool_offset):
     rng = np.random.default_rng(1)
@@ -149,6 +150,7 @@ def ik_batch():
     return call
 
 
+@pytest.mark.slow
 def test_ik_round_trip(ik_batch):
     rng = np.random.default_rng(4)
     n = IK_BATCH
@@ -170,6 +172,7 @@ def test_ik_round_trip(ik_batch):
     assert np.all(q >= bf.Q_LOWER + 0.02 - 1e-6) and np.all(q <= bf.Q_UPPER - 0.02 + 1e-6)
 
 
+@pytest.mark.slow
 def test_ik_unreachable_target_stays_finite_and_in_limits(ik_batch):
     p = jnp.asarray([[3.0, 3.0, 3.0], [0.6, 0.8, 0.2]], jnp.float32)
     r = jnp.asarray(np.stack([np.eye(3), np.eye(3)]), jnp.float32)
@@ -181,6 +184,7 @@ def test_ik_unreachable_target_stays_finite_and_in_limits(ik_batch):
     assert float(res.pos_err[0]) > 1.0  # honest about failing
 
 
+@pytest.mark.slow
 def test_ik_seeded_from_neighbour_stays_close(ik_batch):
     """Continuity: a small pose change solved from the previous solution gives a small joint change."""
     q0 = jnp.asarray(bf.NEUTRAL_Q, jnp.float32)

@@ -49,6 +49,7 @@ def arm():
     return m, mjx.put_model(m)
 
 
+@pytest.mark.slow
 def test_lean_step_equals_mujoco_over_50_steps(arm):
     # reference: MuJoCo C (float64) on the same model and state; the lean step runs in float32, so
     # single-precision rounding through 50 steps of a stiff model (measured 7e-7 rad, 7e-5 rad/s).

@@ -2,12 +2,18 @@
 
 import json
 import os
-import sys
+import runpy
 
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
-import merge_throughput as mt  # noqa: E402
+from srcp_jax.provenance import merge_result_rows as merge
+
+BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+
+
+def _main(script: str):
+    """A benchmarks/ script's main, run from its file (scripts are entry points, not modules)."""
+    return runpy.run_path(os.path.join(BENCH, script))["main"]
 
 
 def _part(commit="abc1234", device="gpu: H100 x1", n=16384, cps=1000.0):
@@ -23,7 +29,7 @@ def test_merge_adds_rows_with_the_run_name_and_keeps_old_ones(tmp_path):
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     a.write_text(json.dumps(_part(n=16384)))
     b.write_text(json.dumps(_part(n=65536, cps=2000.0)))
-    mt.main(["--run", "new", "--into", str(into), str(a), str(b)])
+    _main("merge_throughput.py")(["--run", "new", "--into", str(into), str(a), str(b)])
     out = json.loads(into.read_text())
     assert isinstance(out, list) and [r["run"] for r in out] == ["old", "new", "new"]
     assert [r["num_envs"] for r in out] == [1, 16384, 65536]
@@ -36,38 +42,37 @@ def test_merge_adds_rows_with_the_run_name_and_keeps_old_ones(tmp_path):
 def test_merge_refuses_a_taken_name_mixed_parts_and_empty_files(tmp_path):
     target = [{"run": "old", "num_envs": 1}]
     with pytest.raises(ValueError, match="already in the results"):
-        mt.merge(target, "old", [("a", _part())])
+        merge(target, "old", [("a", _part())])
     with pytest.raises(ValueError, match="disagree on git_commit"):
-        mt.merge(target, "new", [("a", _part()), ("b", _part(commit="fff0000"))])
+        merge(target, "new", [("a", _part()), ("b", _part(commit="fff0000"))])
     with pytest.raises(ValueError, match="more than once"):
-        mt.merge(target, "new", [("x/a.json", _part()), ("y/a.json", _part())])
+        merge(target, "new", [("x/a.json", _part()), ("y/a.json", _part())])
     with pytest.raises(ValueError, match="already in the results"):
-        mt.merge([{"run": "r0"}], "r0", [("a", _part())])
+        merge([{"run": "r0"}], "r0", [("a", _part())])
     with pytest.raises(ValueError, match="not a list of rows"):
-        mt.merge({"rows": [], "runs": {}}, "new", [("a", _part())])
+        merge({"rows": [], "runs": {}}, "new", [("a", _part())])
     with pytest.raises(ValueError, match="name no commit"):
-        mt.merge(target, "new", [("a", _part(commit="unknown"))])
+        merge(target, "new", [("a", _part(commit="unknown"))])
     with pytest.raises(ValueError, match="uncommitted"):
-        mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))])
-    assert len(mt.merge(target, "new", [("a", _part(commit="abc1234-dirty"))], allow_dirty=True)) == 2
+        merge(target, "new", [("a", _part(commit="abc1234-dirty"))])
+    assert len(merge(target, "new", [("a", _part(commit="abc1234-dirty"))], allow_dirty=True)) == 2
     with pytest.raises(ValueError, match="no rows"):
-        mt.merge(target, "new", [("a", {"rows": []})])
+        merge(target, "new", [("a", {"rows": []})])
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     into = tmp_path / "t.json"
     into.write_text(json.dumps(target))
     with pytest.raises(SystemExit, match="cannot read"):
-        mt.main(["--run", "new", "--into", str(into), str(bad)])
+        _main("merge_throughput.py")(["--run", "new", "--into", str(into), str(bad)])
     assert json.loads(into.read_text()) == target  # untouched
 
 
+@pytest.mark.slow
 def test_env_throughput_refuses_to_write_over_a_merged_results_file(tmp_path):
-    import env_throughput
-
     merged = tmp_path / "env_throughput.json"
     merged.write_text(json.dumps([{"run": "old", "num_envs": 1}]))
     with pytest.raises(SystemExit):
-        env_throughput.main(["--out", str(merged), "--num-envs", "1"])
+        _main("env_throughput.py")(["--out", str(merged), "--num-envs", "1"])
     assert json.loads(merged.read_text()) == [{"run": "old", "num_envs": 1}]  # untouched
 
 

@@ -116,6 +116,7 @@ def cpu_episode(env, bank, actions):
     return np.stack(obs), np.array(rewards), np.array(aborted)
 
 
+@pytest.mark.slow
 def test_reset_matches_bank_start(mjx_episode, bank, env):
     s0 = mjx_episode[0]
     assert int(s0.traj) == 0 and int(s0.t) == 0
@@ -131,6 +132,7 @@ def test_reset_matches_bank_start(mjx_episode, bank, env):
     assert not bool(s0.terminal) and not bool(s0.truncated)
 
 
+@pytest.mark.slow
 def test_parity_with_cpu_real_robot(mjx_episode, cpu_episode):
     obs_cpu, rew_cpu, aborted_cpu = cpu_episode
     obs_mjx = np.stack([np.asarray(s.obs) for s in mjx_episode])
@@ -147,6 +149,7 @@ def test_parity_with_cpu_real_robot(mjx_episode, cpu_episode):
     assert 0.0 < rew_cpu.min() and rew_cpu.max() < 1.0
 
 
+@pytest.mark.slow
 def test_truncated_only_at_trajectory_end(mjx_episode, bank):
     L = int(bank[2][0])
     assert len(mjx_episode) == L  # reset + L-1 steps
@@ -155,6 +158,7 @@ def test_truncated_only_at_trajectory_end(mjx_episode, bank):
     assert [int(s.t) for s in mjx_episode] == list(range(L))
 
 
+@pytest.mark.slow
 def test_reset_draws_trajectories_from_bank(jitted, bank):
     reset, _, _ = jitted
     drawn = [int(reset(jax.random.PRNGKey(k)).traj) for k in range(16)]
@@ -178,6 +182,7 @@ def abort_transition(jitted):
     return jax.device_get(step(s, u))
 
 
+@pytest.mark.slow
 def test_terminal_on_path_tolerance_abort(abort_transition):
     s = abort_transition
     assert bool(s.terminal)
@@ -186,6 +191,7 @@ def test_terminal_on_path_tolerance_abort(abort_transition):
     assert np.isfinite(np.asarray(s.obs)).all()
 
 
+@pytest.mark.slow
 def test_step_compiles_once(mjx_episode, abort_transition, jitted):
     _, _, traces = jitted
     # 11 episode steps + 1 abort step, from reset states and from step states: one trace.
@@ -193,6 +199,7 @@ def test_step_compiles_once(mjx_episode, abort_transition, jitted):
     assert traces["reset"] == 1, traces
 
 
+@pytest.mark.slow
 def test_dynamics_recorder_on_the_env_matches_the_robot_recorder(env, bank):
     """srcp_jax.dynamics_data.record_env (the recorder on the vectorised env) on the module's bank:
     the same random corrections as the robot recorder (same seed), readings equal to the CPU
@@ -260,6 +267,7 @@ def _loose(dots):
     return [ln.strip()[:160] for ln in dots if "precision = [HIGHEST, HIGHEST]" not in ln]
 
 
+@pytest.mark.slow
 def test_physics_and_controller_matmuls_are_full_float32(env):
     """Every matmul the env's reset and step trace carries precision HIGHEST, so a GPU cannot run
     them as TF32: on an H100 the default precision moved the parity episode's observations by

@@ -45,6 +45,7 @@ def step_fn():
     return policy.make_policy_step(SAC, MDP, False)
 
 
+@pytest.mark.slow
 def test_episode_transitions_flags_and_rewards(agent, step_fn, slow_traj):
     q, qd = slow_traj
     robot = RealRobot(hidden_seed=0)
@@ -70,6 +71,7 @@ def test_episode_transitions_flags_and_rewards(agent, step_fn, slow_traj):
     assert np.all(np.isfinite(lg.q_cmd)) and res.fallback_commands == 0
 
 
+@pytest.mark.slow
 def test_faults_never_crash_and_stay_safe(agent, step_fn, slow_traj):
     q, qd = slow_traj
     am = np.asarray(mdp.a_max(MDP))
@@ -122,6 +124,7 @@ def _robot():
     return RealRobot(hidden_seed=0, noise=False)  # deterministic (latency and mismatch stay on)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path, slow_traj, short_traj):
     train = tset(slow_traj, short_traj, neutral_move(0.2, 2.0))
     ev = tset(short_traj)
@@ -151,6 +154,7 @@ def test_resume_equals_uninterrupted(tmp_path, slow_traj, short_traj):
         online.load_checkpoint(tmp_path / "a")
 
 
+@pytest.mark.slow
 def test_realtime_mode_runs_at_20hz_with_concurrent_learner(tmp_path, short_traj):
     train = tset(short_traj, neutral_move(0.05, 0.5))
     oc = online.OnlineConfig(episodes=2, eval_every=0, timing="realtime")
@@ -166,6 +170,7 @@ def test_realtime_mode_runs_at_20hz_with_concurrent_learner(tmp_path, short_traj
     assert m["reward"].size == steps
 
 
+@pytest.mark.slow
 def test_sigkill_resume_cli(tmp_path):
     """The CLI killed with SIGKILL mid-run resumes from its last checkpoint and finishes; every
     finished episode's data is on disk; the result equals an uninterrupted run."""

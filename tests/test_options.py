@@ -2,8 +2,6 @@
 its name says on numbers that can be checked by hand, and configs saved before they existed load."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -12,8 +10,6 @@ import pytest
 
 from srcp_jax import mdp
 from srcp_jax.agents import sac
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 
 def test_paper_config_keeps_its_hash_and_old_dicts_load():
@@ -133,7 +129,7 @@ def test_random_payload_slot_matches_a_fixed_payload_and_disturbance_reaches_lin
 
 
 def test_pretrain_overrides_reach_every_config():
-    from pretrain import apply_overrides
+    from srcp_jax.cli import apply_pretrain_overrides as apply_overrides
 
     from srcp_jax.envs.mjx_env import RandomizationConfig
     from srcp_jax.training.pretrain import PretrainConfig

@@ -78,6 +78,7 @@ def test_identity_reproduces_nominal_and_real_robot_machinery(short_traj):
     assert lat > 0  # the second robot had a real latency
 
 
+@pytest.mark.slow
 def test_one_step_and_open_loop_definitions(short_traj):
     """On noise-free data from a model, that model has zero error in both metrics; others do not."""
     truth = model_lib.ArmParams().replace(sea_damping=(6.0, 3.0, 2.0, 2.0, 0.5, 0.5, 0.3), s1_spring_ref=-1.8)
@@ -90,6 +91,7 @@ def test_one_step_and_open_loop_definitions(short_traj):
     assert off["one_step_rmse"]["q_mean_rad"] > 1e-5 and off["open_loop_rmse"]["q_mean_rad"] > 1e-5
 
 
+@pytest.mark.slow
 def test_recovers_one_scaled_stiffness_and_latency():
     """Synthetic robot: nominal structure, SEA stiffness of S0 x 0.8, latency 3 ms. The fit (7
     stiffness factors free, default weak prior, latency grid 0/3/6) picks latency 3 and recovers S0

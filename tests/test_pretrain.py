@@ -7,8 +7,8 @@ One trainer is compiled per module (single seed, then the same jit for two seeds
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import os
+import runpy
 
 import jax
 import jax.numpy as jnp
@@ -61,6 +61,7 @@ def _episode(env, traj, u, tol=None):
     return s, out
 
 
+@pytest.mark.slow
 def test_toy_env_episode_convention_and_mdp(envs):
     env = envs[0]
     traj = 3
@@ -85,6 +86,7 @@ def test_toy_env_episode_convention_and_mdp(envs):
     assert len(trajs) > 1
 
 
+@pytest.mark.slow
 def test_toy_env_abort_and_correction_helps(envs):
     env = envs[0]
     u0 = jnp.full((14,), 0.5, jnp.float32)
@@ -105,6 +107,7 @@ def test_toy_env_abort_and_correction_helps(envs):
 # ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_learns_beats_baseline(run, trainer):
     res, logged = run
     assert res.stopped == "done" and res.env_steps == 6400
@@ -131,6 +134,7 @@ def test_learns_beats_baseline(run, trainer):
     assert float(train_m[-1]["episode/count"][0]) > 0
 
 
+@pytest.mark.slow
 def test_metrics_namespaced_and_no_recompile(run, trainer):
     _, logged = run
     keys = set().union(*(m.keys() for _, m in logged))
@@ -151,6 +155,7 @@ def test_metrics_namespaced_and_no_recompile(run, trainer):
     assert trainer.sac_cfg.batch_size == PCFG.batch_size
 
 
+@pytest.mark.slow
 def test_vmapped_seeds_equal_single_seed_runs(trainer, run):
     del run  # compile the single-seed chunk first (shared)
     both = trainer.init(seeds=[5, 6])
@@ -173,6 +178,7 @@ def test_vmapped_seeds_equal_single_seed_runs(trainer, run):
     assert int(both.agent.step[0]) > 0
 
 
+@pytest.mark.slow
 def test_time_limit_stops_cleanly(trainer, run):
     del run
     state = trainer.init(seeds=[0])
@@ -215,46 +221,47 @@ def test_trainer_rejects_bad_setups(envs):
         Pretrainer(env, SACConfig(), PCFG, other)
 
 
-def _cli():
+def _cli_main():
+    """experiments/pretrain.py's main, run from the file (the script is an entry point, not a module)."""
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "pretrain.py")
-    spec = importlib.util.spec_from_file_location("pretrain_cli", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return runpy.run_path(path)["main"]
 
 
 def test_cli_overrides():
-    cli = _cli()
-    s, p, applied = cli.apply_overrides(SACConfig(), PretrainConfig(), [
+    from srcp_jax.cli import apply_pretrain_overrides
+
+    s, p, applied = apply_pretrain_overrides(SACConfig(), PretrainConfig(), [
         "batch_size=512", "sac.discount=0.8", "actor_hidden_sizes=64,64", "lr_period_updates=none",
         "pretrain.eval_every=1e5", "target_entropy=-3.5"])
     assert p.batch_size == 512 and s.discount == 0.8 and s.actor_hidden_sizes == (64, 64)
     assert p.lr_period_updates is None and p.eval_every == 100_000 and s.target_entropy == -3.5
     assert applied["pretrain.batch_size"] == 512
     with pytest.raises(ValueError, match="unknown key 'batchsize'"):
-        cli.apply_overrides(SACConfig(), PretrainConfig(), ["batchsize=3"])
+        apply_pretrain_overrides(SACConfig(), PretrainConfig(), ["batchsize=3"])
     with pytest.raises(ValueError, match="expected an integer"):
-        cli.apply_overrides(SACConfig(), PretrainConfig(), ["num_envs=1.5"])
+        apply_pretrain_overrides(SACConfig(), PretrainConfig(), ["num_envs=1.5"])
     with pytest.raises(ValueError, match="PretrainConfig's"):
-        cli.apply_overrides(SACConfig(), PretrainConfig(), ["sac.batch_size=3"])
-    with pytest.raises(ValueError, match="key=value"):
-        cli.apply_overrides(SACConfig(), PretrainConfig(), ["num_envs"])
+        apply_pretrain_overrides(SACConfig(), PretrainConfig(), ["sac.batch_size=3"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        apply_pretrain_overrides(SACConfig(), PretrainConfig(), ["num_envs"])
     with pytest.raises(ValueError, match="num_envs must be a positive int"):
-        cli.apply_overrides(SACConfig(), PretrainConfig(), ["num_envs=0"])
+        apply_pretrain_overrides(SACConfig(), PretrainConfig(), ["num_envs=0"])
     with pytest.raises(ValueError, match="policy must be one of"):
-        cli.apply_overrides(SACConfig(), PretrainConfig(), ["policy=gauss"])
+        apply_pretrain_overrides(SACConfig(), PretrainConfig(), ["policy=gauss"])
 
 
 def test_cli_physics_step_resolves_to_what_runs():
     # a fresh MJX run records the step 'auto' resolves to on this backend, never 'auto'
-    cli = _cli()
+    from srcp_jax.envs import registry
+
     want = "lean" if jax.default_backend() == "cpu" else "tree"
-    assert cli.resolve_physics_step(None) == cli.resolve_physics_step("auto") == want
-    assert cli.resolve_physics_step("tree") == "tree"
+    assert registry.resolve_physics_step(None) == registry.resolve_physics_step("auto") == want
+    assert registry.resolve_physics_step("tree") == "tree"
+    assert registry.EnvSpec(kind="mjx").resolved().physics_step == want
 
 
 def test_cli_rejects_bad_device_flags(capsys):
-    cli = _cli()
+    main = _cli_main()
     base = ["--env", "toy", "--num-envs", "6", "--steps", "100", "--out", "/nonexistent/never_written"]
     cases = [(["--devices", "-1"], "--devices must be >= 0"),
              (["--coordinator", "127.0.0.1:1234"], "needs all of --coordinator, --num-processes and --process-id"),
@@ -264,6 +271,6 @@ def test_cli_rejects_bad_device_flags(capsys):
              (["--physics-step", "tree"], "--physics-step applies to --env mjx only, got --env toy")]
     for extra, msg in cases:
         with pytest.raises(SystemExit) as e:
-            cli.main(base + extra)
+            main(base + extra)
         assert e.value.code == 2
         assert msg in capsys.readouterr().err, extra

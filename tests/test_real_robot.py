@@ -148,6 +148,7 @@ def test_path_tolerance_abort_and_stop():
 
 # Regression: the first calibrated gains (Kd = 0.05 s * Kp) had a saturation limit cycle here;
 # Kd was re-chosen from a linearised two-mass stability analysis over the hidden ranges.
+@pytest.mark.slow
 def test_safe_stop_leaves_a_resting_arm_at_rest():
     robot = rr.RealRobot(hidden_seed=None)
     robot.reset(N, settle_s=2.0)
@@ -264,6 +265,7 @@ def test_bad_reset_and_step_arrays():
 # ------------------------------------------------------------------ constructions agree
 
 
+@pytest.mark.slow
 def test_serial_construction_matches_rotor(slow_traj):
     """Both SEA constructions realise the same equations: reset is a static equilibrium in both
     (regression: the serial reset used to ignore the S1 assist spring, a 37 Nm kick) and the

@@ -27,6 +27,7 @@ def episode(short_traj):
     return ev.run_reference(rr.RealRobot(hidden_seed=0), q[:3], qd[:3])
 
 
+@pytest.mark.slow
 def test_frames_and_gif(episode, tmp_path):
     moved = dataclasses.replace(episode, q_obs=episode.q_obs + np.array([0.4, -0.3, 0.3, 0.4, 0.0, 0.3, 0.0]))
     path = tmp_path / "sub" / "tracking.gif"

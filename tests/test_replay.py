@@ -64,6 +64,7 @@ def test_ring_wraparound_with_batch_inserts():
         replay_insert(buf, numbered(0, 6))
 
 
+@pytest.mark.slow
 def test_sampling_uniform_over_filled_slots_only():
     buf = replay_init(100, example_transition(OBS, ACT))
     buf = insert(buf, numbered(0, 10))
@@ -84,6 +85,7 @@ def test_sampling_uniform_over_filled_slots_only():
     np.testing.assert_array_equal(np.asarray(a.obs), np.asarray(b.obs))
 
 
+@pytest.mark.slow
 def test_vmap_one_buffer_per_seed():
     ex = example_transition(OBS, ACT)
     bufs = jax.vmap(lambda _: replay_init(8, ex))(jnp.arange(2))
@@ -98,6 +100,7 @@ def test_vmap_one_buffer_per_seed():
     assert r.shape == (2, 64) and r[0].max() <= 2 and r[1].min() >= 100 and r[1].max() <= 102
 
 
+@pytest.mark.slow
 def test_checkpoint_roundtrip_orbax_and_npz(tmp_path):
     import orbax.checkpoint as ocp
 

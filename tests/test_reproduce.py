@@ -6,17 +6,18 @@ from __future__ import annotations
 
 import json
 import os
+import runpy
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
-
-import reproduce_paper as rp  # noqa: E402
+# the script's functions, run from its file (scripts are entry points, not modules)
+rp = types.SimpleNamespace(**runpy.run_path(str(ROOT / "experiments" / "reproduce_paper.py")))
 
 
 def test_across_seeds_t_interval_by_hand():
@@ -60,6 +61,7 @@ def _exec_notebook(path: Path, env: dict):
         os.environ.update(old)
 
 
+@pytest.mark.slow
 def test_pipeline_end_to_end_tiny_and_notebooks(tmp_path):
     out, work = tmp_path / "res", tmp_path / "work"
     cmd = [sys.executable, str(ROOT / "experiments" / "reproduce_paper.py"), "--preset", "quick", "--episodes", "3",

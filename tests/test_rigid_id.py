@@ -31,6 +31,7 @@ def test_chain_structure(nominal):
     np.testing.assert_allclose(ch.mass[-1], m.body_mass[-2] + m.body_mass[-1], rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_gravity_only_matches_mj_inverse_at_zero(nominal):
     m, ch = nominal
     z = np.zeros(7)
@@ -39,6 +40,7 @@ def test_gravity_only_matches_mj_inverse_at_zero(nominal):
     np.testing.assert_allclose(tau, _mj_inverse(m, z, z, z), atol=1e-10)
 
 
+@pytest.mark.slow
 def test_matches_mj_inverse_random_states(nominal):
     m, ch = nominal
     rng = np.random.default_rng(0)
@@ -52,6 +54,7 @@ def test_matches_mj_inverse_random_states(nominal):
     np.testing.assert_allclose(f32, ref, atol=1e-3 * np.abs(ref).max())
 
 
+@pytest.mark.slow
 def test_tilted_mount_and_no_gravity_match_mj_inverse():
     """A mount rotated about a horizontal axis (gravity then acts differently on the chain) and a
     model with gravity disabled: the base transform and the gravity flag are handled."""

@@ -80,6 +80,7 @@ def test_orientation_sampler_stays_in_cone():
 # --------------------------------------------------------------------------- generated set
 
 
+@pytest.mark.slow
 def test_shapes_and_metadata(ts):
     n, t_max = ts.q.shape[:2]
     assert n == N == len(ts)
@@ -98,6 +99,7 @@ def test_shapes_and_metadata(ts):
     json.dumps(m)  # serialisable
 
 
+@pytest.mark.slow
 def test_limits_respected(ts):
     tr.validate_trajectory(ts.q, ts.qd, ts.lengths, ts.qdd, dt=ts.dt)  # raises on any violation
     valid = ts.mask[..., None]
@@ -110,6 +112,7 @@ def test_limits_respected(ts):
     assert np.median(peak.max(axis=1)) > 0.8
 
 
+@pytest.mark.slow
 def test_start_and_end_at_rest(ts):
     idx = np.arange(N)
     last = ts.lengths - 1
@@ -122,6 +125,7 @@ def test_start_and_end_at_rest(ts):
         np.testing.assert_array_equal(ts.qd[i, last[i]:], 0.0)
 
 
+@pytest.mark.slow
 def test_dt_spacing_and_waypoints(ts):
     dt = ts.dt
     assert dt == 0.05
@@ -140,6 +144,7 @@ def test_dt_spacing_and_waypoints(ts):
     np.testing.assert_allclose(ts.durations, (ts.lengths - 1) * dt)
 
 
+@pytest.mark.slow
 def test_waypoints_reach_their_poses_in_region(ts, tip_fn):
     k = ts.waypoints_q.shape[1]
     tips = np.asarray(tip_fn(jnp.asarray(ts.waypoints_q.reshape(-1, 7)))).reshape(N, k, 3)
@@ -156,6 +161,7 @@ def test_waypoints_reach_their_poses_in_region(ts, tip_fn):
     assert np.all(np.arccos(np.clip(np.sum(z * z_target, -1), -1, 1)) <= CFG.ik_rot_tol * 1.01)
 
 
+@pytest.mark.slow
 def test_mean_duration_matches_paper(ts):
     mean = float(ts.durations.mean())
     steps = float((ts.lengths - 1).mean())
@@ -165,6 +171,7 @@ def test_mean_duration_matches_paper(ts):
     assert 4.5 <= mean <= 7.5
 
 
+@pytest.mark.slow
 def test_deterministic_and_prefix_stable(ts):
     again = _generate(8, SEED)
     for f in tr._ARRAY_FIELDS:
@@ -177,6 +184,7 @@ def test_deterministic_and_prefix_stable(ts):
     assert not np.array_equal(other.lengths, ts.lengths[:8])
 
 
+@pytest.mark.slow
 def test_collision_fn_is_honoured(tip_fn):
     """A fake obstacle: everything with the tool point below z = 0 'collides'."""
     calls = []
@@ -194,6 +202,7 @@ def test_collision_fn_is_honoured(tip_fn):
     assert np.all(out.waypoint_pos[..., 2] >= -CFG.ik_pos_tol)
 
 
+@pytest.mark.slow
 def test_missing_collision_checker_is_recorded(monkeypatch):
     monkeypatch.setitem(sys.modules, "srcp_jax.model", None)  # makes the import fail
     with pytest.warns(RuntimeWarning, match="collision checking skipped"):
@@ -204,6 +213,7 @@ def test_missing_collision_checker_is_recorded(monkeypatch):
 # --------------------------------------------------------------------------- persistence
 
 
+@pytest.mark.slow
 def test_save_load_round_trip_exact(ts, tmp_path):
     extra = {"baseline_mu": np.random.default_rng(0).normal(size=(N, 7)), "baseline_sigma": np.arange(N, dtype=float)}
     ts2 = dataclasses.replace(ts, extras=extra, metadata={**ts.metadata, "note": {"who": "test", "k": [1, 2]}})
@@ -246,6 +256,7 @@ def test_load_missing_file(tmp_path):
         tr.load(tmp_path / "nope.npz")
 
 
+@pytest.mark.slow
 def test_load_corrupt_and_truncated(small, tmp_path):
     path = small.save(tmp_path / "ok.npz")
     raw = path.read_bytes()
@@ -257,6 +268,7 @@ def test_load_corrupt_and_truncated(small, tmp_path):
         tr.load(tmp_path / "junk.npz")
 
 
+@pytest.mark.slow
 def test_load_missing_array(small, tmp_path):
     arrays, meta = _arrays(small)
     del arrays["qd"]
@@ -264,6 +276,7 @@ def test_load_missing_array(small, tmp_path):
         tr.load(_write(tmp_path / "m.npz", arrays, meta))
 
 
+@pytest.mark.slow
 def test_load_wrong_shape(small, tmp_path):
     arrays, meta = _arrays(small)
     arrays["qdd"] = arrays["qdd"][:, :, :6]
@@ -271,6 +284,7 @@ def test_load_wrong_shape(small, tmp_path):
         tr.load(_write(tmp_path / "s.npz", arrays, meta))
 
 
+@pytest.mark.slow
 def test_load_nan(small, tmp_path):
     arrays, meta = _arrays(small)
     arrays["q"][1, 5, 2] = np.nan
@@ -278,6 +292,7 @@ def test_load_nan(small, tmp_path):
         tr.load(_write(tmp_path / "n.npz", arrays, meta))
 
 
+@pytest.mark.slow
 def test_load_out_of_limits(small, tmp_path):
     arrays, meta = _arrays(small)
     arrays["q"][2, 7, 3] = bf.Q_UPPER[3] + 0.1
@@ -285,6 +300,7 @@ def test_load_out_of_limits(small, tmp_path):
         tr.load(_write(tmp_path / "l.npz", arrays, meta))
 
 
+@pytest.mark.slow
 def test_load_version_mismatch(small, tmp_path):
     arrays, meta = _arrays(small)
     meta["format_version"] = "srcp_jax.trajectories/0"
@@ -339,6 +355,7 @@ def test_validate_trajectory_messages():
         tr.validate_trajectory(q, moving, rest_tol=1e-9)
 
 
+@pytest.mark.slow
 def test_joint_names(ts):
     np.testing.assert_array_equal(ts.joint("left_e1"), ts.q[..., 3])
     np.testing.assert_array_equal(ts.joint("w2", "qd"), ts.qd[..., 6])
@@ -365,6 +382,7 @@ def test_config_validation():
 # --------------------------------------------------------------------------- named sets
 
 
+@pytest.mark.slow
 def test_standard_sets(tmp_path, monkeypatch):
     assert tr.TEST_SET_SEED == 20220523
     seeds = {tr.standard_seed("test"), tr.standard_seed("validation"), tr.standard_seed("train"), tr.standard_seed("train", 1)}

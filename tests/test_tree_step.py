@@ -53,6 +53,7 @@ def arm():
     return m, mjx.put_model(m)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
 def test_tree_step_equals_mujoco_over_50_steps_with_randomised_fields(arm, x64):
     # the eight per-episode fields the MJX env randomises are read from the mjx.Model argument;
@@ -94,6 +95,7 @@ def _compare_with_mujoco(m, x64):
     np.testing.assert_allclose(float(b.time), dc.time, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_gravity_bias_equals_mujoco_at_rest(arm):
     # masses and inertias read from the mjx.Model: scaled in both models, not in the one the bias was built from
     m, mx = arm

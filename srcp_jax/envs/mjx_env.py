@@ -1,7 +1,8 @@
 """The vectorised MJX environment: flexible arm + vendor ID controller + the paper's MDP.
 
-Written for one env (`reset(rng)`, `step(state, u)`) and vmapped outside. Per 20 Hz step:
-`mdp.apply_action` (scale -> 4 Hz filter -> corrected, clipped reference), the controller's
+Written for one env (`reset(rng)`, `step(state, u)`) and vmapped outside; the reset, the step
+skeleton and the state's MDP fields are `envs.base.BankEnv`'s, this module supplies the physics.
+Per 20 Hz step: `mdp.apply_action` (scale -> 4 Hz filter -> corrected, clipped reference), the controller's
 Hermite segment and its inverse-dynamics feed-forward on the nominal rigid model (vmapped over
 the inner steps, recomputed every `ff_period` ms), then a `lax.scan` over the 1 kHz inner steps
 (PD on link-side encoders + smooth Coulomb friction + `mjx.step`), then reward, safety check and
@@ -33,6 +34,7 @@ from srcp_jax import mdp
 from srcp_jax import model as model_lib
 from srcp_jax import rigid_id
 from srcp_jax.envs import common as _common
+from srcp_jax.envs.base import BankEnv, EnvState, Physics
 from srcp_jax.envs import physics_steps
 from srcp_jax.envs import tree_step
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (re-exported codes)
@@ -98,31 +100,19 @@ class PhysParams:
 
 
 @flax.struct.dataclass
-class EnvState:
+class MJXEnvState(EnvState):
+    """`EnvState` (the MDP side) plus the MJX physics."""
+
     data: mjx.Data
     phys: PhysParams
     seg: tuple  # (q0, v0, q1, v1) of the last commanded segment
-    carry: mdp.ControlCarry
-    hist: mdp.History
-    traj: jnp.ndarray  # () int32 index into the bank
-    t: jnp.ndarray  # () int32
-    obs: jnp.ndarray  # (112,)
-    reward: jnp.ndarray
-    terminal: jnp.ndarray  # safety abort
-    truncated: jnp.ndarray  # trajectory end
-    metrics: dict
-    rng: jnp.ndarray
 
 
-class MJXEnv:
+class MJXEnv(BankEnv):
     """Static things only: models, index arrays, configs, the trajectory bank on device."""
 
-    obs_size = mdp.OBS_SIZE
-
-    @property
-    def action_size(self) -> int:
-        """The policy's action size for this env's MDP (14, or 7 without velocity corrections)."""
-        return mdp.action_dim(self.mdp_cfg)
+    State = MJXEnvState
+    reset_keys = 2  # k_phys (randomisation), k_obs (encoder noise)
 
     def __init__(self, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),
@@ -166,8 +156,7 @@ class MJXEnv:
         self._gravity = tree_step.make_gravity_bias(self.m_cpu)  # the reset's static load
         self.nom_cpu = model_lib.load_model_from_xml(model_lib.build_nominal_mjcf(params))
         self.chain = rigid_id.SerialChain.from_model(self.nom_cpu)  # the feed-forward's rigid model
-        self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
-        self.num_traj = int(self.bank_q.shape[0])
+        self._set_bank(bank_q, bank_qd, bank_len)
         self.link_qpos = jnp.asarray(self.idx.link_qpos)
         self.link_dof = jnp.asarray(self.idx.link_dof)
         self.link_jnt = jnp.asarray(self.m_cpu.dof_jntid[self.idx.link_dof])
@@ -250,9 +239,6 @@ class MJXEnv:
     def _encoders(self, rng, phys, q, qd):
         return _common.encoder_noise(rng, q, qd, phys.noise_q, phys.noise_qd)
 
-    def _ref(self, traj, t):
-        return _common.bank_window(self, traj, t)
-
     def _equilibrium(self, m: mjx.Model, q0: jnp.ndarray) -> mjx.Data:
         """Links at q0 at rest, each motor pre-deflected by the static load its SEA carries: the
         link-side gravity (RNE at zero velocity, `tree_step.make_gravity_bias`: the unrolled
@@ -306,42 +292,24 @@ class MJXEnv:
         d, _ = jax.lax.scan(inner, d, (ff, q_i, qd_i, noise))
         return d
 
-    # ------------------------------------------------------------------ API
-    def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> EnvState:
-        rng, k_traj, k_phys, k_obs = jax.random.split(rng, 4)
-        if traj is None:
-            traj = jax.random.randint(k_traj, (), 0, self.num_traj)
-        traj = jnp.asarray(traj, jnp.int32)
+    # ------------------------------------------------------------------ physics (BankEnv hooks)
+    def reset_physics(self, traj, ref, k_phys, k_obs):
+        """The episode's physical parameters and the links at rest at p_r(0)."""
         phys = self.randomize(k_phys)
         m = self._model(phys)
-        p_r0, p_r1, p_r2 = self._ref(traj, 0)
+        p_r0 = ref[0]
         q0 = p_r0[:7]
         d = self._equilibrium(m, q0)
         q, qd = self._encoders(k_obs, phys, *self._read(d))
-        hist, carry, obs, metrics = _common.episode_start(self.mdp_cfg, q, qd, p_r0, p_r1, p_r2)
-        return EnvState(data=d, phys=phys, seg=(q0, p_r0[7:], q0, p_r0[7:]), carry=carry, hist=hist, traj=traj,
-                        t=jnp.int32(0), obs=obs, reward=jnp.float32(0.0), terminal=jnp.bool_(False),
-                        truncated=jnp.bool_(False), metrics=metrics, rng=rng)
+        return {"data": d, "phys": phys, "seg": (q0, p_r0[7:], q0, p_r0[7:])}, q, qd
 
-    def step(self, state: EnvState, u: jnp.ndarray) -> EnvState:
-        cfg = self.mdp_cfg
+    def step_physics(self, state: MJXEnvState, q_f, qd_f) -> Physics:
+        """One 20 Hz segment of the controller and 1 kHz physics towards (q_f, q̇_f)."""
         rng, k_phys, k_obs = jax.random.split(state.rng, 3)
         m = self._model(state.phys)
-        t = state.t
-        _, p_r1, _ = self._ref(state.traj, t)
-        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:])
         seg = (state.seg[2], state.seg[3], q_f, qd_f)
         d = self.physics_segment(m, state.data, state.phys, state.seg, seg, k_phys)
         q_true, qd_true = self._read(d)
         q, qd = self._encoders(k_obs, state.phys, q_true, qd_true)
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        hist, obs, r, terminal, truncated, metrics = mdp.post_physics(
-            cfg, state.hist, t, self.bank_q[state.traj], self.bank_qd[state.traj], self.bank_len[state.traj],
-            q, qd, q_true, finite, q_f, a_applied, info, self.path_tolerance, self.limit_margin)
-        t1 = t + 1
-        return state.replace(data=d, seg=seg, carry=carry, hist=hist, t=t1, obs=obs, reward=r,
-                             terminal=terminal, truncated=truncated, metrics=metrics, rng=rng)
-
-    def step_autoreset(self, state: EnvState, u: jnp.ndarray):
-        """step, then reset with a fresh trajectory where the episode ended (envs/common.py)."""
-        return _common.step_autoreset(self, state, u)
+        return Physics({"data": d, "seg": seg}, rng, q, qd, q_true, finite)

@@ -1,15 +1,11 @@
 """A cheap pure-JAX stand-in for the MJX env: FOR CPU TESTS AND SMOKE RUNS ONLY.
 
 Vmapped MJX is pathologically slow on CPU (docs/platform_notes.md), so the training
-loop's tests and CPU smoke runs use this env. It has the SAME interface as `MJXEnv`
-(`obs_size`, `action_size`, `mdp_cfg`, `num_traj`, `bank_len`, `reset(rng, traj=None)`,
-`step(state, u)`, `step_autoreset(state, u)`, and an `EnvState` with `obs`, `reward`,
-`terminal`, `truncated`, `metrics` {e_q, e_v, abs_err_q, abs_err_v, abort_reason, clipped}) and
-the SAME MDP: `mdp.apply_action` (scale -> 4 Hz filter -> corrected, clipped reference),
-`mdp.reward`, `mdp.make_obs`, the history, `mdp.reference_window` over an on-device trajectory
-bank, the same episode convention (at step t the action corrects point t+1; `truncated` when
-point L-1 is reached; `terminal` on a safety abort: path tolerance or a non-finite state). Only
-the physics differs. Nothing learned on it says anything about the robot.
+loop's tests and CPU smoke runs use this env. It is an `envs.base.BankEnv` like `MJXEnv`: the
+SAME interface (`envs.base.Env`), state fields, reset, step skeleton and MDP (`mdp.apply_action`,
+`mdp.post_physics`, the history, `mdp.reference_window` over an on-device trajectory bank, the
+same episode convention; `terminal` on a safety abort: path tolerance or a non-finite state, no
+joint-limit abort). Only the physics differs. Nothing learned on it says anything about the robot.
 
 Physics: a first-order lag per joint with an imperfect velocity feed-forward and a constant
 per-joint offset (think of gravity sag), on the commanded (corrected) point q_f, q̇_f:
@@ -29,7 +25,6 @@ optional encoder noise is added to the observation.
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import flax.struct
 import jax
@@ -40,6 +35,7 @@ from srcp_jax import baxter_facts as bf
 from srcp_jax import configs
 from srcp_jax import mdp
 from srcp_jax.envs import common as _common
+from srcp_jax.envs.base import BankEnv, EnvState, Physics
 
 from srcp_jax.mdp import ABORT_LIMIT, ABORT_NONE, ABORT_NONFINITE, ABORT_PATH  # noqa: F401  (shared codes)
 
@@ -70,39 +66,27 @@ class ToyDynamicsConfig(configs.Config):
 
 
 @flax.struct.dataclass
-class ToyEnvState:
+class ToyEnvState(EnvState):
+    """`EnvState` (the MDP side) plus the toy physics."""
+
     q: jnp.ndarray  # (7,) true joint positions
     qd: jnp.ndarray  # (7,) true joint velocities
     offset: jnp.ndarray  # (7,) this episode's b
-    carry: mdp.ControlCarry
-    hist: mdp.History
-    traj: jnp.ndarray  # () int32 index into the bank
-    t: jnp.ndarray  # () int32
-    obs: jnp.ndarray  # (112,)
-    reward: jnp.ndarray
-    terminal: jnp.ndarray  # safety abort
-    truncated: jnp.ndarray  # trajectory end
-    metrics: dict
-    rng: jnp.ndarray
 
 
-class ToyEnv:
+class ToyEnv(BankEnv):
     """Static things only: configs and the trajectory bank on device (see the module docstring)."""
 
-    obs_size = mdp.OBS_SIZE
-
-    @property
-    def action_size(self) -> int:
-        """The policy's action size for this env's MDP (14, or 7 without velocity corrections)."""
-        return mdp.action_dim(self.mdp_cfg)
+    State = ToyEnvState
+    reset_keys = 2  # k_phys (offset randomisation), k_obs (encoder noise)
+    limit_margin = None  # no joint-limit abort
 
     def __init__(self, bank_q: np.ndarray, bank_qd: np.ndarray, bank_len: np.ndarray,
                  mdp_cfg: mdp.MDPConfig = mdp.MDPConfig(),
                  dynamics: ToyDynamicsConfig = ToyDynamicsConfig(),
                  path_tolerance: float = 0.35):
         self.mdp_cfg, self.dynamics, self.path_tolerance = mdp_cfg, dynamics, float(path_tolerance)
-        self.bank_q, self.bank_qd, self.bank_len = _common.device_bank(bank_q, bank_qd, bank_len)
-        self.num_traj = int(self.bank_q.shape[0])
+        self._set_bank(bank_q, bank_qd, bank_len)
         k = np.asarray(dynamics.lag, np.float32)
         self._k = jnp.asarray(k)
         self._c = jnp.asarray(dynamics.feedforward * (1.0 - k), jnp.float32)
@@ -114,54 +98,28 @@ class ToyEnv:
         """Build from a `srcp_jax.trajectories.TrajectorySet`."""
         return cls(ts.q, ts.qd, ts.lengths, **kw)
 
-    # ------------------------------------------------------------------ helpers
-    def _ref(self, traj, t):
-        return _common.bank_window(self, traj, t)
-
     def _encoders(self, rng, q, qd):
         d = self.dynamics
         return _common.encoder_noise(rng, q, qd, float(d.encoder_noise_q), float(d.encoder_noise_qd))
 
-    # ------------------------------------------------------------------ API
-    def reset(self, rng: jnp.ndarray, traj: Optional[jnp.ndarray] = None) -> ToyEnvState:
-        rng, k_traj, k_phys, k_obs = jax.random.split(rng, 4)
-        if traj is None:
-            traj = jax.random.randint(k_traj, (), 0, self.num_traj)
-        traj = jnp.asarray(traj, jnp.int32)
+    # ------------------------------------------------------------------ physics (BankEnv hooks)
+    def reset_physics(self, traj, ref, k_phys, k_obs):
+        """At rest at the settled pose q_r(0) + b/k of this episode's offset b."""
         r = self.dynamics.offset_randomization
         scale = jax.random.uniform(k_phys, (7,), minval=1.0 - r, maxval=1.0 + r) if r > 0 else jnp.ones(7)
         offset = self._b * scale
-        p_r0, p_r1, p_r2 = self._ref(traj, 0)
-        q = p_r0[:7] + offset / self._k
+        q = ref[0][:7] + offset / self._k
         qd = jnp.zeros(7, jnp.float32)
-        hist, carry, obs, metrics = _common.episode_start(self.mdp_cfg, *self._encoders(k_obs, q, qd), p_r0, p_r1, p_r2)
-        return ToyEnvState(q=q, qd=qd, offset=offset, carry=carry, hist=hist, traj=traj, t=jnp.int32(0), obs=obs,
-                           reward=jnp.float32(0.0), terminal=jnp.bool_(False), truncated=jnp.bool_(False),
-                           metrics=metrics, rng=rng)
+        return {"q": q, "qd": qd, "offset": offset}, *self._encoders(k_obs, q, qd)
 
-    def step(self, state: ToyEnvState, u: jnp.ndarray) -> ToyEnvState:
-        cfg = self.mdp_cfg
+    def step_physics(self, state: ToyEnvState, q_f, qd_f) -> Physics:
         rng, k_obs = jax.random.split(state.rng)
-        t = state.t
-        _, p_r1, _ = self._ref(state.traj, t)
-        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:])
-        q_true = state.q + self._k * (q_f - state.q) + self._c * cfg.dt * qd_f + state.offset
-        qd_true = (q_true - state.q) / cfg.dt
+        q_true = state.q + self._k * (q_f - state.q) + self._c * self.mdp_cfg.dt * qd_f + state.offset
+        qd_true = (q_true - state.q) / self.mdp_cfg.dt
         q, qd = self._encoders(k_obs, q_true, qd_true)
         finite = jnp.all(jnp.isfinite(q_true)) & jnp.all(jnp.isfinite(qd_true))
-        hist, obs, r, terminal, truncated, metrics = mdp.post_physics(
-            cfg, state.hist, t, self.bank_q[state.traj], self.bank_qd[state.traj], self.bank_len[state.traj],
-            q, qd, q_true, finite, q_f, a_applied, info, self.path_tolerance, None)
-        t1 = t + 1
-        q_true = jnp.where(finite, q_true, state.q)
-        qd_true = jnp.where(finite, qd_true, state.qd)
-        return state.replace(q=q_true, qd=qd_true, carry=carry, hist=hist, t=t1, obs=obs,
-                             reward=r, terminal=terminal, truncated=truncated,
-                             metrics=metrics, rng=rng)
-
-    def step_autoreset(self, state: ToyEnvState, u: jnp.ndarray):
-        """step, then reset with a fresh trajectory where the episode ended (envs/common.py)."""
-        return _common.step_autoreset(self, state, u)
+        fields = {"q": jnp.where(finite, q_true, state.q), "qd": jnp.where(finite, qd_true, state.qd)}
+        return Physics(fields, rng, q, qd, q_true, finite)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -25,7 +25,8 @@ Layout of a checkpoint directory (`save(directory, ...)` writes one step into it
   is committed).
 * Self-describing: `restore(directory)` rebuilds the agent from configs.json alone (no training
   script); with an env it rebuilds the whole `PretrainState` and checks the checkpoint's MDPConfig
-  against the env's (`MDPConfig.check_compatible`, raising `MDPMismatchError`). Missing, partial
+  against the env's (`MDPConfig.check_compatible`, raising `MDPMismatchError`). The "env" entry
+  is an `envs.registry.EnvSpec` (`Restored.env_spec`, `Restored.make_envs`). Missing, partial
   or corrupt checkpoints raise `CheckpointError` naming the path.
 * Falling back: `load_newest_intact(directory, load_step)` tries the step `latest` names, then the
   older ones (pretraining `step_*` or online-loop `ep_*`), and says which it skipped and why;
@@ -194,10 +195,11 @@ def _orbax_restore(path: Path) -> dict[str, np.ndarray]:
 # ------------------------------------------------------------------------------------------------
 
 
-def configs_of(trainer: Pretrainer, env_info: Optional[Mapping[str, Any]] = None) -> dict:
-    """The configs dict `save` expects, from a trainer (its resolved SACConfig)."""
-    return {"sac": trainer.sac_cfg, "pretrain": trainer.pcfg, "mdp": trainer.env.mdp_cfg,
-            "env": dict(env_info or {})}
+def configs_of(trainer: Pretrainer, env_info=None) -> dict:
+    """The configs dict `save` expects, from a trainer (its resolved SACConfig); `env_info`: the
+    env's `envs.registry.EnvSpec` (stored as its `to_dict()`) or an env description dict."""
+    env = env_info.to_dict() if hasattr(env_info, "to_dict") else dict(env_info or {})
+    return {"sac": trainer.sac_cfg, "pretrain": trainer.pcfg, "mdp": trainer.env.mdp_cfg, "env": env}
 
 
 def _configs_json(configs: Mapping[str, Any]) -> dict:
@@ -357,6 +359,20 @@ class Restored:
     @property
     def env_steps(self) -> int:
         return int(self.meta["env_steps"])
+
+    @property
+    def env_spec(self):
+        """The env description as an `envs.registry.EnvSpec` (every older form reads; ValueError
+        if the description is not one of the registry's, e.g. written by hand)."""
+        from srcp_jax.envs.registry import EnvSpec  # noqa: PLC0415 (the env backends only when asked)
+
+        return EnvSpec.from_dict(self.env_info)
+
+    def make_envs(self):
+        """(train env, eval env) the checkpoint was trained with (`envs.registry.make`)."""
+        from srcp_jax.envs import registry  # noqa: PLC0415
+
+        return registry.make(self.env_spec)
 
     @property
     def replay(self) -> Optional[ReplayBuffer]:
