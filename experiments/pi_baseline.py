@@ -8,7 +8,7 @@ The law (`srcp_jax/pi_law.py`): a_q = -k_p Δq - k_i I, I(t) = I(t-1) + Δq(t) w
 a_v = 0, sent as the policy's raw action u through `mdp.apply_action` (filter, bound, limit clip).
 Gains are scalars (the same on every joint).
 
-Tuning: every (k_p, k_i) of the grid on the first --train-n TRAINING trajectories at 0 kg on the
+Tuning: every (k_p, k_i) of the grid on the first --train-n TRAINING trajectories at each --tune-payloads (default 0 kg) on the
 CPU real robot (--hidden-seed), score = mean over trajectories of the Σ joint error (1e-2 rad);
 a grid point with any safety abort is not eligible. With --refine, one more round at half the
 coarse spacing around the best point (a best point on the grid's upper edge is extended past it).
@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--validation-n", type=non_negative_int, default=20,
                     help="validation trajectories to confirm the chosen gains (0: skip)")
     ap.add_argument("--test-n", type=positive_int, default=100, help="test trajectories")
+    ap.add_argument("--tune-payloads", type=non_negative_float, nargs="+", default=[0.0],
+                    help="payloads (kg) the tuning score averages over (training trajectories only)")
     ap.add_argument("--payload", type=non_negative_float, nargs="+", default=[0.0, 0.9],
                     help="test payloads (kg) at --hidden-seed")
     ap.add_argument("--hidden-seed", type=int, default=0, help="hidden seed of the tuning and main test robot")
@@ -84,16 +86,22 @@ def _corrector_factory(kp: float, ki: float, mdp_cfg: mdp.MDPConfig):
     return lambda: pi_law.PICorrector(kp, ki, mdp_cfg)
 
 
-def score_gains(kp, ki, trajs, n, hidden_seed, mdp_cfg) -> dict:
-    """Mean Σ joint error (1e-2 rad) of (kp, ki) on the first n trajectories at 0 kg; a fresh robot
-    per call, so every grid point sees the same noise stream."""
+def score_gains(kp, ki, trajs, n, hidden_seed, mdp_cfg, payloads=(0.0,)) -> dict:
+    """Mean Σ joint error (1e-2 rad) of (kp, ki) on the first n trajectories, over the tuning
+    payloads (each trajectory once per payload); a fresh robot per call, so every grid point sees
+    the same noise stream."""
     t0 = time.perf_counter()
-    summ, per, _ = ev.evaluate_set(_robot_factory(hidden_seed, 0.0), trajs, n=n,
-                                   corrector_factory=_corrector_factory(kp, ki, mdp_cfg), keep_logs=0)
-    sums = np.array([p["joint_err"].sum() * 100 for p in per])
+    sums, ees, aborts = [], [], 0
+    for kg in payloads:
+        summ, per, _ = ev.evaluate_set(_robot_factory(hidden_seed, kg), trajs, n=n,
+                                       corrector_factory=_corrector_factory(kp, ki, mdp_cfg), keep_logs=0)
+        sums += [p["joint_err"].sum() * 100 for p in per]
+        ees.append(summ["ee_error_cm"])
+        aborts += summ["aborts"]
+    sums = np.array(sums)
     return {"kp": float(kp), "ki": float(ki), "mean_sum_error_1e-2rad": float(np.nanmean(sums)),
             "sd_sum_error_1e-2rad": float(np.nanstd(sums, ddof=1)) if len(sums) > 1 else 0.0,
-            "ee_error_cm": summ["ee_error_cm"], "aborts": summ["aborts"],
+            "ee_error_cm": float(np.mean(ees)), "aborts": aborts, "payloads_kg": [float(k) for k in payloads],
             "wallclock_s": time.perf_counter() - t0}
 
 
@@ -122,7 +130,7 @@ def tune(args, mdp_cfg) -> dict:
     kp_grid, ki_grid = sorted(set(args.kp_grid)), sorted(set(args.ki_grid))
     t0 = time.perf_counter()
     base = ev.evaluate_set(_robot_factory(args.hidden_seed, 0.0), trajs, n=n, keep_logs=0)[0]
-    print(f"tuning on {n} training trajectories, 0 kg, hidden seed {args.hidden_seed}; "
+    print(f"tuning on {n} training trajectories, payloads {list(args.tune_payloads)} kg, hidden seed {args.hidden_seed}; "
           f"vendor baseline Σ {base['sum_error_1e-2rad']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
     rows, done = [], set()
 
@@ -132,7 +140,7 @@ def tune(args, mdp_cfg) -> dict:
             if key in done:
                 continue
             done.add(key)
-            r = score_gains(kp, ki, trajs, n, args.hidden_seed, mdp_cfg)
+            r = score_gains(kp, ki, trajs, n, args.hidden_seed, mdp_cfg, args.tune_payloads)
             r["stage"] = stage
             rows.append(r)
             print(f"  [{stage}] k_p {kp:.3g} k_i {ki:.3g}: Σ {r['mean_sum_error_1e-2rad']:.3f} ± "
@@ -151,7 +159,7 @@ def tune(args, mdp_cfg) -> dict:
     all_ki = sorted({r["ki"] for r in rows})
     edge = {"kp_at_upper_edge": best["kp"] == all_kp[-1], "ki_at_upper_edge": best["ki"] == all_ki[-1],
             "kp_at_zero": best["kp"] == 0.0, "ki_at_zero": best["ki"] == 0.0}
-    return {"set": "train", "n": n, "payload_kg": 0.0, "hidden_seed": args.hidden_seed,
+    return {"set": "train", "n": n, "payload_kg": list(args.tune_payloads), "hidden_seed": args.hidden_seed,
             "criterion": "mean over trajectories of the Σ joint error (1e-2 rad); points with aborts excluded",
             "baseline_sum_error_1e-2rad": base["sum_error_1e-2rad"], "kp_grid": kp_grid, "ki_grid": ki_grid,
             "refine": bool(args.refine), "rows": rows, "chosen": {"kp": best["kp"], "ki": best["ki"]},
