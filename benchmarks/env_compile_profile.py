@@ -14,21 +14,17 @@ times come from benchmarks/env_throughput.py on the GPU. Prints a table last.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from mujoco import mjx  # noqa: E402
-
-from experiments.cli_types import positive_int  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax import trajectories as trj  # noqa: E402
-from srcp_jax.envs import physics_steps  # noqa: E402
-from srcp_jax.envs.mjx_env import MJXEnv  # noqa: E402
+from srcp_jax.cli import positive_int
+from srcp_jax import provenance
+from srcp_jax import trajectories as trj
+from srcp_jax.envs import physics_steps
+from srcp_jax.envs.mjx_env import MJXEnv
 
 
 def timed(fn, *args) -> dict:

@@ -16,22 +16,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from mujoco import mjx  # noqa: E402
-
-from srcp_jax import model as model_lib  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax import trajectories as tr  # noqa: E402
-from srcp_jax.envs import physics_steps  # noqa: E402
-from srcp_jax.envs.mjx_env import MJXEnv  # noqa: E402
+from srcp_jax import model as model_lib
+from srcp_jax import provenance
+from srcp_jax import trajectories as tr
+from srcp_jax.envs import physics_steps
+from srcp_jax.envs.mjx_env import MJXEnv
 
 
 def peak_bytes():

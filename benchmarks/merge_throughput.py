@@ -16,43 +16,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import provenance  # noqa: E402
-
-
-PROVENANCE = ("git_commit", "packages", "device", "seeds", "config_hash", "config")
-
-
-def merge(target: list, run: str, parts: list[tuple[str, dict]], allow_dirty: bool = False) -> list:
-    if not isinstance(target, list) or not all(isinstance(r, dict) for r in target):
-        raise ValueError("the results file is not a list of rows")
-    if any(r.get("run") == run for r in target):
-        raise ValueError(f"run {run!r} is already in the results; pick a new name")
-    if not parts:
-        raise ValueError("no part files given")
-    names = [os.path.basename(path) for path, _ in parts]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ValueError(f"part file names given more than once: {dup}")
-    for path, p in parts:
-        if not isinstance(p, dict) or not isinstance(p.get("rows"), list) or not p["rows"]:
-            raise ValueError(f"{path}: no rows (not an env_throughput.py result?)")
-    for key in ("git_commit", "device"):
-        seen = {p.get(key) for _, p in parts}
-        if len(seen) != 1:
-            raise ValueError(f"parts disagree on {key}: {sorted(map(str, seen))}")
-    commit = str(parts[0][1].get("git_commit"))
-    if commit in ("None", "unknown", "HEAD", ""):
-        raise ValueError(f"the parts name no commit (git_commit = {commit!r}): set SRCP_GIT_COMMIT on the device")
-    if commit.endswith("-dirty") and not allow_dirty:
-        raise ValueError(f"the parts come from an uncommitted tree ({commit}); pass --allow-dirty to merge anyway")
-    new = [{**{k: p.get(k) for k in PROVENANCE}, **r, "run": run, "part": os.path.basename(path)}
-           for path, p in parts for r in p["rows"]]
-    return list(target) + new
+from srcp_jax import provenance
 
 
 def main(argv=None):
@@ -72,7 +38,7 @@ def main(argv=None):
     with open(args.into) as f:
         target = json.load(f)
     try:
-        out = merge(target, args.run, parts, allow_dirty=args.allow_dirty)
+        out = provenance.merge_result_rows(target, args.run, parts, allow_dirty=args.allow_dirty)
     except ValueError as e:
         sys.exit(f"error: {e}")
     provenance.write_json(args.into, out)

@@ -19,13 +19,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import provenance  # noqa: E402
+from srcp_jax import provenance
 
 
 def row_of(run: str, zero_shot: str | None) -> dict:

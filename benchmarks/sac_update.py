@@ -21,20 +21,17 @@ import json
 import os
 import platform
 import subprocess
-import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from srcp_jax.agents import sac
+from srcp_jax.agents.replay import Transition
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
-from srcp_jax.agents import sac  # noqa: E402
-from srcp_jax.agents.replay import Transition  # noqa: E402
 
 IMPLS = {
     "sac_beta_implicit": dict(policy="beta", beta_sampler="implicit"),

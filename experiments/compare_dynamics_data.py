@@ -13,42 +13,10 @@ same for the one-step change (q_obs(t+1) - q_obs(t)), which is what a coarse sim
 from __future__ import annotations
 
 import argparse
-import os
-import sys
-
-import numpy as np
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import dynamics_data as dd  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
 
 
-def compare(a, b) -> dict:
-    ea, eb = a.extras, b.extras
-    n = min(len(a), len(b))
-    if n == 0:
-        raise ValueError("no common trajectories")
-    if not np.array_equal(np.asarray(a.lengths[:n]), np.asarray(b.lengths[:n])):
-        raise ValueError("the datasets' first trajectories differ (different reference sets?)")
-    # u past a trajectory's abort is padding (0.5): compare the actions both datasets applied, i.e.
-    # u[:m - 1] for m = the points both reached (action t corrects point t + 1)
-    reached = np.minimum(np.asarray(ea["n_reached"][:n]), np.asarray(eb["n_reached"][:n]))
-    if not all(np.allclose(ea["u"][i, :max(int(m) - 1, 0)], eb["u"][i, :max(int(m) - 1, 0)])
-               for i, m in enumerate(reached)):
-        raise ValueError("the datasets' random corrections differ (different --seed / --correction-scale?)")
-    dq, dqd, ddq = [], [], []
-    for i, m in enumerate(int(x) for x in reached):
-        if m < 2:
-            continue
-        dq.append(ea["q_obs"][i, :m] - eb["q_obs"][i, :m])
-        dqd.append(ea["qd_obs"][i, :m] - eb["qd_obs"][i, :m])
-        ddq.append(np.diff(ea["q_obs"][i, :m], axis=0) - np.diff(eb["q_obs"][i, :m], axis=0))
-    rms = lambda x: np.sqrt(np.mean(np.concatenate(x) ** 2, axis=0))  # noqa: E731
-    return {"n_trajectories": n, "points": int(sum(len(x) for x in dq)),
-            "q_rms_1e-3rad": (1e3 * rms(dq)).tolist(), "qd_rms_rad_s": rms(dqd).tolist(),
-            "one_step_dq_rms_1e-3rad": (1e3 * rms(ddq)).tolist(),
-            "aborted": {"a": int(np.sum(ea["aborted"][:n])), "b": int(np.sum(eb["aborted"][:n]))}}
+from srcp_jax import dynamics_data as dd
+from srcp_jax import provenance
 
 
 def main(argv=None):
@@ -59,7 +27,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     try:
         a, b = dd.load(args.a), dd.load(args.b)
-        res = compare(a, b)
+        res = dd.compare(a, b)
     except (OSError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     cfg = {"a": args.a, "b": args.b, "a_meta": a.metadata["dynamics_data"], "b_meta": b.metadata["dynamics_data"]}

@@ -8,20 +8,16 @@ through the learned model open loop and one step at a time, and compares errors.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import coarse_sim as cs  # noqa: E402
-from srcp_jax import evaluation as ev  # noqa: E402
-from srcp_jax import mdp, policy  # noqa: E402
-from srcp_jax import real_robot as rr  # noqa: E402
-from srcp_jax import trajectories as tr  # noqa: E402
-from srcp_jax.training import checkpoint as ckpt  # noqa: E402
+from srcp_jax import coarse_sim as cs
+from srcp_jax import evaluation as ev
+from srcp_jax import mdp, policy
+from srcp_jax import real_robot as rr
+from srcp_jax import trajectories as tr
+from srcp_jax.training import checkpoint as ckpt
 
 
 def main(argv=None):

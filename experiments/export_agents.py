@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax.training import checkpoint as ckpt  # noqa: E402
-from srcp_jax.training import online  # noqa: E402
+from srcp_jax.training import checkpoint as ckpt
+from srcp_jax.training import online
 
 
 def main(argv=None):

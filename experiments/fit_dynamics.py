@@ -14,15 +14,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 import time
 
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import coarse_sim as cs  # noqa: E402
-from srcp_jax import dynamics_data as dd  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
+from srcp_jax import coarse_sim as cs
+from srcp_jax import dynamics_data as dd
+from srcp_jax import provenance
 
 
 def _fit_and_score(ds, cfg):

@@ -24,20 +24,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import coarse_sim as cs  # noqa: E402
-from srcp_jax import dynamics_data as dd  # noqa: E402
-from srcp_jax import model as model_lib  # noqa: E402
-from srcp_jax import physics_fit as pf  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
+from srcp_jax import coarse_sim as cs
+from srcp_jax import dynamics_data as dd
+from srcp_jax import model as model_lib
+from srcp_jax import physics_fit as pf
+from srcp_jax import provenance
 
 JOINTS = ("s0", "s1", "e0", "e1", "w0", "w1", "w2")
 

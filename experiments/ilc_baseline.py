@@ -25,17 +25,13 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import controller as ctl  # noqa: E402
-from srcp_jax import evaluation as ev  # noqa: E402
-from srcp_jax import ilc  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax import real_robot as rr  # noqa: E402
-from srcp_jax import trajectories as tr  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cli_types import gain_float, non_negative_float, non_negative_int, positive_float, positive_int  # noqa: E402
+from srcp_jax import controller as ctl
+from srcp_jax import evaluation as ev
+from srcp_jax import ilc
+from srcp_jax import provenance
+from srcp_jax import real_robot as rr
+from srcp_jax import trajectories as tr
+from srcp_jax.cli import gain_float, non_negative_float, non_negative_int, positive_float, positive_int
 
 # The sweep grid (scalar gains, the same on every joint).
 SWEEP_GRID = {

@@ -17,15 +17,11 @@ corrections per trajectory index and seed, same format):
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import dynamics_data as dd  # noqa: E402
-from srcp_jax import real_robot as rr  # noqa: E402
-from srcp_jax import trajectories as tr  # noqa: E402
+from srcp_jax import dynamics_data as dd
+from srcp_jax import real_robot as rr
+from srcp_jax import trajectories as tr
 
 
 def main(argv=None):

@@ -16,21 +16,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from evaluate import load_corrector, load_set, non_negative_float, positive_int
 
-from evaluate import load_corrector, load_set, non_negative_float, positive_int  # noqa: E402
-
-from srcp_jax import controller as ctl  # noqa: E402
-from srcp_jax import evaluation as ev  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax import real_robot as rr  # noqa: E402
-from srcp_jax import render  # noqa: E402
+from srcp_jax import controller as ctl
+from srcp_jax import evaluation as ev
+from srcp_jax import provenance
+from srcp_jax import real_robot as rr
+from srcp_jax import render
 
 
 def main(argv=None):

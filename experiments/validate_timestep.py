@@ -8,18 +8,14 @@ encoder noise so the comparison is deterministic).
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from srcp_jax import evaluation as ev  # noqa: E402
-from srcp_jax import model as model_lib  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax import real_robot as rr  # noqa: E402
-from srcp_jax import trajectories as tr  # noqa: E402
+from srcp_jax import evaluation as ev
+from srcp_jax import model as model_lib
+from srcp_jax import provenance
+from srcp_jax import real_robot as rr
+from srcp_jax import trajectories as tr
 
 
 def main(argv=None):

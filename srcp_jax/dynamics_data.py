@@ -334,3 +334,34 @@ def record_env(env, trajs: tr.TrajectorySet, n: Optional[int] = None, correction
         out = Path(out)
         ds.save(out if out.suffix == ".npz" else out.with_suffix(".npz"))
     return ds
+
+
+def compare(a: tr.TrajectorySet, b: tr.TrajectorySet) -> dict:
+    """Gap between two recorded datasets of the same references and random corrections (e.g. the
+    real robot and a simulator): per-joint RMS of q, q̇ and of the one-step change of q over the
+    points both reached (experiments/compare_dynamics_data.py). ValueError if the datasets do not
+    follow the same references and corrections."""
+    ea, eb = a.extras, b.extras
+    n = min(len(a), len(b))
+    if n == 0:
+        raise ValueError("no common trajectories")
+    if not np.array_equal(np.asarray(a.lengths[:n]), np.asarray(b.lengths[:n])):
+        raise ValueError("the datasets' first trajectories differ (different reference sets?)")
+    # u past a trajectory's abort is padding (0.5): compare the actions both datasets applied, i.e.
+    # u[:m - 1] for m = the points both reached (action t corrects point t + 1)
+    reached = np.minimum(np.asarray(ea["n_reached"][:n]), np.asarray(eb["n_reached"][:n]))
+    if not all(np.allclose(ea["u"][i, :max(int(m) - 1, 0)], eb["u"][i, :max(int(m) - 1, 0)])
+               for i, m in enumerate(reached)):
+        raise ValueError("the datasets' random corrections differ (different --seed / --correction-scale?)")
+    dq, dqd, ddq = [], [], []
+    for i, m in enumerate(int(x) for x in reached):
+        if m < 2:
+            continue
+        dq.append(ea["q_obs"][i, :m] - eb["q_obs"][i, :m])
+        dqd.append(ea["qd_obs"][i, :m] - eb["qd_obs"][i, :m])
+        ddq.append(np.diff(ea["q_obs"][i, :m], axis=0) - np.diff(eb["q_obs"][i, :m], axis=0))
+    rms = lambda x: np.sqrt(np.mean(np.concatenate(x) ** 2, axis=0))  # noqa: E731
+    return {"n_trajectories": n, "points": int(sum(len(x) for x in dq)),
+            "q_rms_1e-3rad": (1e3 * rms(dq)).tolist(), "qd_rms_rad_s": rms(dqd).tolist(),
+            "one_step_dq_rms_1e-3rad": (1e3 * rms(ddq)).tolist(),
+            "aborted": {"a": int(np.sum(ea["aborted"][:n])), "b": int(np.sum(eb["aborted"][:n]))}}

@@ -107,3 +107,40 @@ def _default(o):
     if isinstance(o, np.bool_):
         return bool(o)
     raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+# Results files that collect rows of several runs
+
+MERGED_PROVENANCE = ("git_commit", "packages", "device", "seeds", "config_hash", "config")
+
+
+def merge_result_rows(target: list, run: str, parts: list[tuple[str, dict]], allow_dirty: bool = False) -> list:
+    """`target` (a results file: a list of rows) with the rows of `parts` [(path, result)] appended,
+    each row carrying its part's provenance (MERGED_PROVENANCE), the run name and the part file's
+    name (benchmarks/merge_throughput.py). ValueError if the run name is taken, the parts disagree
+    on commit or device, name no commit, or come from an uncommitted tree (unless allow_dirty)."""
+    if not isinstance(target, list) or not all(isinstance(r, dict) for r in target):
+        raise ValueError("the results file is not a list of rows")
+    if any(r.get("run") == run for r in target):
+        raise ValueError(f"run {run!r} is already in the results; pick a new name")
+    if not parts:
+        raise ValueError("no part files given")
+    names = [os.path.basename(path) for path, _ in parts]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"part file names given more than once: {dup}")
+    for path, p in parts:
+        if not isinstance(p, dict) or not isinstance(p.get("rows"), list) or not p["rows"]:
+            raise ValueError(f"{path}: no rows (not an env_throughput.py result?)")
+    for key in ("git_commit", "device"):
+        seen = {p.get(key) for _, p in parts}
+        if len(seen) != 1:
+            raise ValueError(f"parts disagree on {key}: {sorted(map(str, seen))}")
+    commit = str(parts[0][1].get("git_commit"))
+    if commit in ("None", "unknown", "HEAD", ""):
+        raise ValueError(f"the parts name no commit (git_commit = {commit!r}): set SRCP_GIT_COMMIT on the device")
+    if commit.endswith("-dirty") and not allow_dirty:
+        raise ValueError(f"the parts come from an uncommitted tree ({commit}); pass --allow-dirty to merge anyway")
+    new = [{**{k: p.get(k) for k in MERGED_PROVENANCE}, **r, "run": run, "part": os.path.basename(path)}
+           for path, p in parts for r in p["rows"]]
+    return list(target) + new

@@ -16,11 +16,6 @@ of the final actor / critic parameters (flattened), the last chunk's metrics and
 from __future__ import annotations
 
 import argparse
-import os
-import sys
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 
 def build_env():

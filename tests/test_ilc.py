@@ -4,9 +4,9 @@ one short trajectory on the real robot."""
 
 from __future__ import annotations
 
-import importlib.util
 import inspect
 import os
+import runpy
 
 import numpy as np
 import pytest
@@ -169,14 +169,12 @@ def test_config_validation():
 
 def test_cli_rejects_bad_values(capsys):
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "ilc_baseline.py")
-    spec = importlib.util.spec_from_file_location("ilc_cli", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    main = runpy.run_path(path)["main"]  # the script is an entry point, run from its file
     for argv, msg in [(["--trajectories", "train"], "invalid choice"), (["--n", "0"], "count must be finite and > 0"),
                       (["--payload", "-1"], "payload (kg) must be finite and >= 0"), (["--iterations", "x"], "not an integer"),
                       (["--cutoff", "11"], "Nyquist"), (["--gain-q", "nan"], "gain")]:
         with pytest.raises(SystemExit) as e:
-            mod.main(argv)
+            main(argv)
         assert e.value.code == 2
         assert msg in capsys.readouterr().err
 
