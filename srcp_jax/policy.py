@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import functools
 import time
-from pathlib import Path
 from typing import Optional
 
 import jax
@@ -27,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srcp_jax import mdp
+from srcp_jax.agent_io import load_agent_any  # noqa: F401  (either checkpoint kind, no training import)
 from srcp_jax.agents import sac
 
 
@@ -88,20 +88,6 @@ def padded_reference(q_ref: np.ndarray, qd_ref: np.ndarray, bucket: int = PAD_BU
     q = np.concatenate([q_ref, np.repeat(q_ref[-1:], T - L, 0)], 0)
     qd = np.concatenate([qd_ref, np.zeros((T - L, qd_ref.shape[1]), np.float32)], 0)
     return jnp.asarray(q), jnp.asarray(qd), jnp.int32(L)
-
-
-def load_agent_any(path, seed_index: int = 0):
-    """(SACAgent, MDPConfig) from an online-loop checkpoint directory (`.../ckpt`, written by
-    `srcp_jax.training.online`) or a pretraining checkpoint (`srcp_jax.training.checkpoint`)."""
-    from srcp_jax.training import checkpoint as ckpt
-    from srcp_jax.training import online
-
-    p = Path(path)
-    if online.is_online_checkpoint(p):
-        st = online.load_checkpoint(p)
-        return st.agent, st.mdp_cfg
-    r = ckpt.restore(p)
-    return r.agent_for_seed(seed_index), r.mdp_cfg
 
 
 class ReferenceCorrector:

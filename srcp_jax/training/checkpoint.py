@@ -27,7 +27,9 @@ Layout of a checkpoint directory (`save(directory, ...)` writes one step into it
   script); with an env it rebuilds the whole `PretrainState` and checks the checkpoint's MDPConfig
   against the env's (`MDPConfig.check_compatible`, raising `MDPMismatchError`). The "env" entry
   is an `envs.registry.EnvSpec` (`Restored.env_spec`, `Restored.make_envs`). Missing, partial
-  or corrupt checkpoints raise `CheckpointError` naming the path.
+  or corrupt checkpoints raise `CheckpointError` naming the path. The file-level helpers (leaves by
+  tree path, orbax, step directories) are `srcp_jax.agent_io`'s, shared with the online format and
+  the driver's policy loading.
 * Falling back: `load_newest_intact(directory, load_step)` tries the step `latest` names, then the
   older ones (pretraining `step_*` or online-loop `ep_*`), and says which it skipped and why;
   `set_latest` points `latest` at the one a resume continues from, moving damaged steps aside.
@@ -45,9 +47,8 @@ import os
 import shutil
 import time
 import uuid
-import warnings
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple, Optional, Union
+from typing import Any, Mapping, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -57,137 +58,34 @@ import optax
 from srcp_jax import mdp
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import HostReplay, ReplayBuffer
+from srcp_jax.agent_io import (  # noqa: F401  (the file-level helpers, shared with the online format)
+    _STEP_PREFIX,
+    FORMAT_VERSION,
+    CheckpointError,
+    PathLike,
+    _fill,
+    _flat,
+    _orbax_restore,
+    _orbax_save,
+    _read_json,
+    _resolve_path,
+    _to_numpy,
+    check_mdp_hash,
+    latest_step,
+    list_steps,
+    read_step,
+    restore_agents,
+    step_name,
+)
 from srcp_jax.training.pretrain import PretrainConfig, Pretrainer, PretrainState
 
-FORMAT_VERSION = "srcp_jax.checkpoint/1"
-_STEP_PREFIX = "step_"
-PathLike = Union[str, os.PathLike]
 
 # PretrainConfig fields that may differ between a checkpoint and the trainer that resumes it.
 RESUME_MUTABLE_FIELDS = ("total_env_steps", "eval_every", "eval_episodes", "eval_seed", "chunk_iterations")
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, incomplete, corrupt or does not fit the requested structure."""
-
-
 class MDPMismatchError(ValueError):
     """The checkpoint's MDPConfig differs from the env's."""
-
-
-# ------------------------------------------------------------------------------------------------
-# Pytree <-> nested dict of numpy arrays
-# ------------------------------------------------------------------------------------------------
-
-
-def _entry_name(entry) -> str:
-    for attr in ("name", "key", "idx"):
-        if hasattr(entry, attr):
-            return str(getattr(entry, attr))
-    return str(entry)
-
-
-def _flat(tree) -> list[tuple[str, Any]]:
-    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return [("/".join(_entry_name(e) for e in path), leaf) for path, leaf in leaves]
-
-
-def _nest(flat: list[tuple[str, Any]]) -> dict:
-    out: dict = {}
-    for key, value in flat:
-        node = out
-        parts = key.split("/")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = value
-    return out
-
-
-def _unnest(nested, prefix="") -> dict[str, Any]:
-    out = {}
-    for k, v in nested.items():
-        key = f"{prefix}/{k}" if prefix else str(k)
-        if isinstance(v, Mapping):
-            out.update(_unnest(v, key))
-        else:
-            out[key] = v
-    return out
-
-
-def _to_numpy(tree) -> list[tuple[str, np.ndarray]]:
-    host = jax.device_get(tree)
-    return [(k, np.asarray(v)) for k, v in _flat(host)]
-
-
-def _size(shape) -> int:
-    return int(np.prod(shape, dtype=np.int64))
-
-
-def _fill(template, restored: dict[str, np.ndarray], where: Path, what: str):
-    """Put `restored` (path -> array) into the structure of `template` (ShapeDtypeStructs),
-    on the default device; by path, else by order. Zero-size leaves (orbax cannot store them,
-    e.g. MJX's empty contact arrays) are not saved and come back as empty arrays."""
-    tmpl = _flat(template)
-    stored = [(k, t) for k, t in tmpl if _size(t.shape) > 0]
-    names = [k for k, _ in stored]
-    if set(names) == set(restored):
-        values = {k: restored[k] for k in names}
-    elif len(restored) == len(stored):
-        values = dict(zip(names, restored.values()))
-        warnings.warn(f"{where}: {what} leaf paths differ from this jax version's; matching by tree order",
-                      RuntimeWarning, stacklevel=3)
-    else:
-        missing = sorted(set(names) - set(restored))[:5]
-        extra = sorted(set(restored) - set(names))[:5]
-        raise CheckpointError(
-            f"checkpoint {where}: {what} does not fit the expected structure ({len(restored)} leaves saved, "
-            f"{len(stored)} expected; missing e.g. {missing}, unexpected e.g. {extra})")
-    arrays = []
-    for name, t in tmpl:
-        if _size(t.shape) == 0:
-            arrays.append(jnp.zeros(t.shape, t.dtype))
-            continue
-        v = np.asarray(values[name])
-        if tuple(v.shape) != tuple(t.shape) or np.dtype(v.dtype) != np.dtype(t.dtype):
-            raise CheckpointError(f"checkpoint {where}: {what} leaf {name!r} has shape {v.shape} {v.dtype}, "
-                                  f"expected {tuple(t.shape)} {np.dtype(t.dtype)}")
-        arrays.append(jnp.asarray(v))
-    return jax.tree.unflatten(jax.tree.structure(template), arrays)
-
-
-def _orbax():
-    import orbax.checkpoint as ocp  # noqa: PLC0415 (import cost only when used)
-
-    return ocp
-
-
-def _checkpointer():
-    """An orbax PyTree checkpointer. In a multi-process JAX run (jax.distributed) it involves this
-    process only (no cross-process barriers): our checkpoints hold host numpy arrays, written by one
-    process (process 0, after gathering the state) and readable by every process on its own."""
-    ocp = _orbax()
-    if jax.process_count() == 1:
-        return ocp.PyTreeCheckpointer()
-    pid = jax.process_index()
-    mo = ocp.options.MultiprocessingOptions(primary_host=pid, active_processes={pid})
-    return ocp.Checkpointer(ocp.PyTreeCheckpointHandler(multiprocessing_options=mo), multiprocessing_options=mo)
-
-
-def _orbax_save(path: Path, flat: list[tuple[str, np.ndarray]]):
-    ckptr = _checkpointer()
-    ckptr.save(os.fspath(Path(path).absolute()), _nest([(k, v) for k, v in flat if v.size > 0]))
-
-
-def _orbax_restore(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_dir():
-        raise CheckpointError(f"checkpoint {path} is missing (incomplete or deleted checkpoint)")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            nested = _checkpointer().restore(os.fspath(Path(path).absolute()))
-    except Exception as e:  # orbax / tensorstore raise many types for damaged files
-        raise CheckpointError(f"checkpoint {path} could not be read (corrupt?): {type(e).__name__}: {e}") from e
-    return {k: np.asarray(v) for k, v in _unnest(nested).items()}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -224,10 +122,6 @@ def _write_json(path: Path, payload) -> None:
         json.dump(payload, fh, indent=2, sort_keys=True)
         fh.flush()
         os.fsync(fh.fileno())
-
-
-def step_name(env_steps: int) -> str:
-    return f"{_STEP_PREFIX}{int(env_steps):012d}"
 
 
 def save(directory: PathLike, state: PretrainState, configs: Mapping[str, Any], include_replay: bool = True,
@@ -295,55 +189,6 @@ def save(directory: PathLike, state: PretrainState, configs: Mapping[str, Any], 
 # ------------------------------------------------------------------------------------------------
 
 
-def list_steps(directory: PathLike) -> list[Path]:
-    """Complete steps (those with meta.json), oldest first."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        return []
-    steps = [p for p in directory.iterdir()
-             if p.is_dir() and p.name.startswith(_STEP_PREFIX) and (p / "meta.json").is_file()]
-    return sorted(steps, key=lambda p: p.name)
-
-
-def latest_step(directory: PathLike) -> Optional[Path]:
-    """The step named by `latest`, else the newest complete step, else None."""
-    directory = Path(directory)
-    marker = directory / "latest"
-    if marker.is_file():
-        p = directory / marker.read_text().strip()
-        if (p / "meta.json").is_file():
-            return p
-    steps = list_steps(directory)
-    return steps[-1] if steps else None
-
-
-def _resolve_path(directory: PathLike, step: Optional[int]) -> Path:
-    directory = Path(directory).absolute()  # orbax needs absolute paths
-    if (directory / "meta.json").is_file():  # a step directory itself
-        return directory
-    if not directory.exists():
-        raise CheckpointError(f"checkpoint directory {directory} does not exist")
-    if step is not None:
-        p = directory / step_name(step)
-        if not (p / "meta.json").is_file():
-            raise CheckpointError(f"checkpoint {p} does not exist or is incomplete (no meta.json)")
-        return p
-    p = latest_step(directory)
-    if p is None:
-        raise CheckpointError(f"no complete checkpoint in {directory}")
-    return p
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        with open(path) as fh:
-            return json.load(fh)
-    except FileNotFoundError as e:
-        raise CheckpointError(f"checkpoint file {path} is missing") from e
-    except (OSError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"checkpoint file {path} could not be read (corrupt?): {e}") from e
-
-
 @dataclasses.dataclass
 class Restored:
     path: Path
@@ -389,20 +234,14 @@ class Restored:
 
 def read_configs(directory: PathLike, step: Optional[int] = None):
     """(path, SACConfig, PretrainConfig, MDPConfig, env_info, meta) of a checkpoint, no arrays read."""
-    path = _resolve_path(directory, step)
-    meta = _read_json(path / "meta.json")
-    if meta.get("format") != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT_VERSION!r}")
-    cj = _read_json(path / "configs.json")
+    path, meta, cj = read_step(directory, step)
     try:
         sac_cfg = sac.SACConfig.from_dict(cj["sac"])
         pcfg = PretrainConfig.from_dict(cj["pretrain"])
         mdp_cfg = mdp.MDPConfig.from_dict(cj["mdp"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path / 'configs.json'} holds invalid configs: {e}") from e
-    if mdp_cfg.config_hash() != meta.get("mdp_config_hash"):
-        raise CheckpointError(f"checkpoint {path}: configs.json's MDPConfig hash {mdp_cfg.config_hash()} differs from "
-                              f"meta.json's {meta.get('mdp_config_hash')} (edited or corrupt)")
+    check_mdp_hash(mdp_cfg, meta.get("mdp_config_hash"), path)
     return path, sac_cfg, pcfg, mdp_cfg, cj.get("env", {}), meta
 
 
@@ -458,13 +297,10 @@ def restore(directory: PathLike, env=None, *, trainer: Optional[Pretrainer] = No
     if env is not None and getattr(env, "mdp_cfg", None) is not None:
         check_mdp(mdp_cfg, env.mdp_cfg, path)
     num_seeds = int(meta["num_seeds"])
-    keys = jnp.zeros((num_seeds, 2), jnp.uint32)
     flat = _orbax_restore(path / "state")
     state = None
     if env is None:
-        template = jax.eval_shape(lambda k: jax.vmap(lambda kk: sac.create_agent(kk, sac_cfg))(k), keys)
-        agent_flat = {k[len("agent/"):]: v for k, v in flat.items() if k.startswith("agent/")}
-        agent = _fill(template, agent_flat, path / "state", "agent")
+        agent = restore_agents(path, flat, sac_cfg, num_seeds)
     else:
         if trainer is None:
             trainer = trainer_for(cfgs, env)

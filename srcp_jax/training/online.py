@@ -1,7 +1,8 @@
 """Online fine-tuning on one robot: the paper's Learning Process.
 
-One robot (anything with `reset(q0) -> Reading`, `step(q_f, qd_f) -> Reading`, `safe_stop()`:
-the CPU `RealRobot`, or `LearnedRobot` below for the paper-protocol informed initialisation),
+One robot (a `srcp_jax.robots.Robot`: `reset(q0) -> Reading`, `step(q_f, qd_f) -> Reading`,
+`safe_stop()`; the CPU `RealRobot`, `SafeSimRobot(PhysicsSim(...))`, or `LearnedRobot` for the
+paper-protocol informed initialisation),
 one episode per reference trajectory. At each 20 Hz step `policy.make_policy_step` (the one MDP
 of `srcp_jax.mdp`) builds s(t) from the encoders, samples u ~ π(·|s) from the ACTING copy of the
 actor, filters / bounds / clips it and the corrected point is sent; the next reading scores the
@@ -42,18 +43,19 @@ flight. RNG: episode e uses `fold_in(PRNGKey(seed), e)` for its actions and
 uninterrupted one (given a deterministic robot).
 
 The library never logs: `progress_fn(kind, episode, metrics)` receives 'train' / 'eval' dicts.
+
+This module is the trainer (`OnlineTrainer`, its real-time learner thread, `init_agent`); the
+episode runner is `training.episode`, the config / state / files `training.online_state`, the
+robots `srcp_jax.robots`; their public names are re-exported here.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import shutil
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -63,351 +65,29 @@ from srcp_jax import baxter_facts as bf
 from srcp_jax import evaluation
 from srcp_jax import mdp
 from srcp_jax import policy as policy_lib
-from srcp_jax.configs import check_fields
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import HostReplay, Transition
 from srcp_jax.training import checkpoint as ckpt_lib
+# the online loop's parts, re-exported here (this module's public names before the split)
+from srcp_jax.robots import LearnedRobot, SafeSimRobot  # noqa: F401
+from srcp_jax.training.episode import EpisodeResult, episode_metrics, run_episode  # noqa: F401
+from srcp_jax.training.online_state import (  # noqa: F401
+    ACTING_UPDATES,
+    ONLINE_FORMAT,
+    TIMINGS,
+    UPDATE_TIMINGS,
+    OnlineConfig,
+    OnlineState,
+    _ckpt_dir,
+    is_online_checkpoint,
+    load_checkpoint,
+    load_episode_transitions,
+    rebuild_replay,
+    save_checkpoint,
+    save_episode,
+)
 
-ONLINE_FORMAT = "srcp_jax.online/1"
-UPDATE_TIMINGS = ("episode_end", "per_step")
-ACTING_UPDATES = ("episode", "step")
-TIMINGS = ("fast", "realtime")
 _CHUNK = 8  # updates per `update_many` call (fixed shape: one compile)
-
-
-@dataclasses.dataclass(frozen=True)
-class OnlineConfig:
-    """Data flow of the online loop (the SAC maths is `SACConfig`; its batch_size (128),
-    learning_starts, replay_capacity are the online defaults and are used as they are)."""
-
-    episodes: int = 1000  # training trajectories on the robot
-    utd: int = 1  # SAC updates per transition (the paper's replay ratio 1)
-    lr_period_episodes: float = 100.0  # triangular LR full cycle, in episodes (-> updates, below)
-    update_timing: str = "episode_end"
-    acting_update: str = "episode"  # "episode" (paper) | "step" (ablation; needs per_step updates)
-    timing: str = "fast"  # "fast" (simulated time) | "realtime" (wall-clock 20 Hz, learner thread)
-    eval_every: int = 50  # episodes; 0 disables periodic evaluation
-    eval_trajectories: int = 10  # validation trajectories per evaluation (never the test set)
-    checkpoint_every: int = 1  # episodes
-    keep_checkpoints: int = 2
-    max_missing_readings: int = 3  # consecutive non-finite readings before the robot is stopped
-    seed: int = 0
-
-    def __post_init__(self):
-        errs = []
-        for name in ("episodes", "utd", "checkpoint_every", "keep_checkpoints", "eval_trajectories"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-                errs.append(f"{name} must be a positive int, got {v!r}")
-        for name in ("eval_every", "max_missing_readings", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                errs.append(f"{name} must be an int >= 0, got {v!r}")
-        if not (isinstance(self.lr_period_episodes, (int, float)) and self.lr_period_episodes > 0):
-            errs.append(f"lr_period_episodes must be > 0, got {self.lr_period_episodes!r}")
-        if self.update_timing not in UPDATE_TIMINGS:
-            errs.append(f"update_timing must be one of {UPDATE_TIMINGS}, got {self.update_timing!r}")
-        if self.acting_update not in ACTING_UPDATES:
-            errs.append(f"acting_update must be one of {ACTING_UPDATES}, got {self.acting_update!r}")
-        if self.timing not in TIMINGS:
-            errs.append(f"timing must be one of {TIMINGS}, got {self.timing!r}")
-        if self.acting_update == "step" and (self.update_timing != "per_step" or self.timing != "fast"):
-            errs.append("acting_update='step' needs update_timing='per_step' and timing='fast'")
-        if errs:
-            raise ValueError("invalid OnlineConfig: " + "; ".join(errs))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "OnlineConfig":
-        check_fields(cls, d)
-        return cls(**dict(d))
-
-
-# ------------------------------------------------------------------------------------------------
-# One episode on the robot
-# ------------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class EpisodeResult:
-    transitions: dict  # name -> (n, ...) float32 arrays (Transition fields); n may be 0
-    log: evaluation.EpisodeLog
-    u: np.ndarray  # (n, 14) raw actions
-    a_applied: np.ndarray  # (n, 14) filtered, rescaled corrections
-    clipped: np.ndarray  # (n,) fraction of the 14 dims changed by a clip
-    reward: np.ndarray  # (n,)
-    missing_readings: int
-    fallback_commands: int
-    latencies_s: np.ndarray  # (n,) policy call latency
-    missed_deadlines: int
-    robot_time_s: float
-    abort_kind: str  # "", "safety", "fault"
-
-
-def _finite(*xs) -> bool:
-    return all(bool(np.all(np.isfinite(x))) for x in xs)
-
-
-def run_episode(robot, step_fn, mdp_cfg: mdp.MDPConfig, actor_params, q_ref: np.ndarray, qd_ref: np.ndarray, key, *,
-                max_missing_readings: int = 3, realtime: bool = False, period_s: float = 0.05,
-                on_transition: Optional[Callable[[int, dict], Any]] = None) -> EpisodeResult:
-    """Execute one reference trajectory with the policy (see module docstring).
-
-    step_fn: `policy.make_policy_step(sac_cfg, mdp_cfg, deterministic)`. on_transition(t, transition_dict) is called as each
-    transition completes and may return new actor params for the next step (acting_update='step')
-    or None."""
-    q_ref = np.asarray(q_ref, np.float64)
-    qd_ref = np.asarray(qd_ref, np.float64)
-    L = q_ref.shape[0]
-    if q_ref.ndim != 2 or q_ref.shape[1] != 7 or qd_ref.shape != q_ref.shape or L < 2:
-        raise ValueError(f"run_episode expects q_ref, qd_ref of shape (T >= 2, 7), got {q_ref.shape}, {qd_ref.shape}")
-    ref = policy_lib.padded_reference(q_ref, qd_ref)
-    q_obs = np.full((L, 7), np.nan)
-    qd_obs = np.full((L, 7), np.nan)
-    q_cmd, qd_cmd = q_ref.copy(), qd_ref.copy()
-    obs_l, u_l, a_l, r_l, term_l, trunc_l, clip_l, lat_l = [], [], [], [], [], [], [], []
-    missing = consecutive = fallback = missed = 0
-    abort_kind, reason, aborted = "", "", False
-
-    rd = robot.reset(q_ref[0])
-    if not _finite(rd.q, rd.qd):
-        raise RuntimeError("robot.reset returned a non-finite reading")
-    last_valid = (np.asarray(rd.q, np.float64), np.asarray(rd.qd, np.float64))
-    q_obs[0], qd_obs[0] = last_valid
-    carry = mdp.carry_init(mdp_cfg, ref[0][0], ref[1][0])
-    hist = mdp.history_init(jnp.zeros(14, jnp.float32))
-    a_prev = jnp.zeros(14, jnp.float32)
-    n_reached = 1
-    t_wall0 = time.perf_counter()
-    for t in range(L):
-        # ---- observe point t, score step t-1, act for t+1 (one jitted call) -------------------------
-        t_call = time.perf_counter()
-        hist, carry, a_applied, packed = step_fn(actor_params, hist, carry, a_prev, np.concatenate(last_valid),
-                                                 np.bool_(t == 0), *ref, np.int32(t), key)
-        out = policy_lib.unpack(np.asarray(packed))
-        obs, r = out["obs"], out["reward"]
-        lat_l.append(time.perf_counter() - t_call)
-        if t > 0:  # complete transition t-1
-            tr = {"obs": obs_l[-1], "action_u": u_l[-1], "reward": np.float32(r), "next_obs": obs,
-                  "terminal": np.float32(abort_kind == "safety"),
-                  "truncated": np.float32(abort_kind != "safety" and (aborted or t == L - 1))}
-            r_l.append(float(r))
-            term_l.append(tr["terminal"])
-            trunc_l.append(tr["truncated"])
-            if on_transition is not None:
-                new_params = on_transition(t - 1, tr)
-                if new_params is not None:
-                    actor_params = new_params
-        if aborted or t == L - 1:
-            break
-        u_np, q_f, qd_f = out["u"][:mdp.action_dim(mdp_cfg)], out["q_f"].astype(np.float64), out["qd_f"].astype(np.float64)
-        if not _finite(q_f, qd_f):  # cannot happen after apply_action; never send it anyway
-            fallback += 1
-            q_f, qd_f = q_ref[t + 1].copy(), qd_ref[t + 1].copy()
-        obs_l.append(obs)
-        u_l.append(u_np)
-        a_l.append(out["a_applied"])
-        clip_l.append(out["clipped"])
-        a_prev = a_applied
-        if realtime:  # the command for point t+1 is due one period after reading t
-            deadline = t_wall0 + (t + 1) * period_s
-            now = time.perf_counter()
-            if now > deadline:
-                missed += 1
-            else:
-                time.sleep(deadline - now)
-        q_cmd[t + 1], qd_cmd[t + 1] = q_f, qd_f
-        try:
-            rd = robot.step(q_f, qd_f)
-        except Exception as e:  # a driver error: stop safely, keep the data, never crash the loop
-            try:
-                robot.safe_stop()
-            except Exception:
-                pass
-            aborted, abort_kind, reason = True, "fault", f"robot error: {type(e).__name__}: {e}"
-            break
-        n_reached = t + 2
-        if _finite(rd.q, rd.qd):
-            last_valid = (np.asarray(rd.q, np.float64), np.asarray(rd.qd, np.float64))
-            consecutive = 0
-        else:
-            missing += 1
-            consecutive += 1
-        q_obs[t + 1], qd_obs[t + 1] = last_valid
-        if rd.aborted:
-            aborted, abort_kind, reason = True, "safety", rd.abort_reason
-        elif consecutive > max_missing_readings:
-            robot.safe_stop()
-            aborted, abort_kind, reason = True, "fault", f"encoder: {consecutive} consecutive missing readings"
-    n = len(r_l)
-    if abort_kind == "fault" and n:
-        trunc_l[-1] = np.float32(1.0)  # ended by a fault, not by the policy: bootstrap
-    obs_a = np.asarray(obs_l[:n], np.float32).reshape(n, -1)
-    next_obs = np.concatenate([obs_a[1:], obs[None]], 0) if n else obs_a
-    transitions = {"obs": obs_a, "action_u": np.asarray(u_l[:n], np.float32).reshape(n, -1),
-                   "reward": np.asarray(r_l, np.float32), "next_obs": np.asarray(next_obs, np.float32),
-                   "terminal": np.asarray(term_l, np.float32), "truncated": np.asarray(trunc_l, np.float32)}
-    log = evaluation.EpisodeLog(q_ref, qd_ref, q_obs, qd_obs, q_cmd, qd_cmd, n_reached, aborted, reason)
-    return EpisodeResult(transitions=transitions, log=log, u=transitions["action_u"],
-                         a_applied=np.asarray(a_l[:n], np.float32).reshape(n, -1),
-                         clipped=np.asarray(clip_l[:n], np.float32), reward=transitions["reward"],
-                         missing_readings=missing, fallback_commands=fallback,
-                         latencies_s=np.asarray(lat_l, np.float64), missed_deadlines=missed,
-                         robot_time_s=(n_reached - 1) * period_s, abort_kind=abort_kind)
-
-
-# ------------------------------------------------------------------------------------------------
-# Episode metrics
-# ------------------------------------------------------------------------------------------------
-
-
-def episode_metrics(res: EpisodeResult, mdp_cfg: mdp.MDPConfig, ee: Optional[evaluation.EEKinematics] = None) -> dict:
-    """Tracking (Table I definitions, sampled actions), reward, smoothness and safety of one episode."""
-    err = evaluation.episode_errors(res.log, ee)
-    out = {"sum_error_1e-2rad": float(np.sum(err["joint_err"]) * 100),
-           "vel_error_sum": float(np.sum(err["joint_vel_err"])),
-           "reward_mean": float(res.reward.mean()) if res.reward.size else float("nan"),
-           "steps": int(res.reward.size), "aborted": bool(res.log.aborted), "abort_kind": res.abort_kind,
-           "abort_reason": res.log.abort_reason, "missing_readings": res.missing_readings,
-           "fallback_commands": res.fallback_commands, "missed_deadlines": res.missed_deadlines,
-           "robot_time_s": res.robot_time_s}
-    if ee is not None:
-        out["ee_error_cm"] = float(err["ee_err"] * 100)
-    out.update(evaluation.smoothness(res.log, u=res.u, a_applied=res.a_applied, a_max=np.asarray(mdp.a_max(mdp_cfg)),
-                                     clipped=res.clipped))
-    lat = res.latencies_s[1:] * 1e3
-    out["latency_ms_mean"] = float(lat.mean()) if lat.size else float("nan")
-    out["latency_ms_max"] = float(lat.max()) if lat.size else float("nan")
-    return out
-
-
-# ------------------------------------------------------------------------------------------------
-# Checkpoints
-# ------------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class OnlineState:
-    agent: sac.SACAgent
-    acting_params: Any
-    episode: int  # episodes completed
-    transitions: int  # transitions stored in total
-    updates: int  # SAC updates done
-    robot_time_s: float  # robot time of training episodes
-    eval_robot_time_s: float
-    wall_s: float  # wall-clock of all invocations so far
-    sac_cfg: sac.SACConfig
-    mdp_cfg: mdp.MDPConfig
-    ocfg: OnlineConfig
-    info: dict  # free-form: init, robot, trajectories
-
-
-def _ckpt_dir(run_dir) -> Path:
-    return Path(run_dir) / "ckpt"
-
-
-def is_online_checkpoint(path) -> bool:
-    latest = Path(path) / "latest"
-    if not latest.is_file():
-        return False
-    state = Path(path) / latest.read_text().strip() / "state.json"
-    return state.is_file() and json.loads(state.read_text()).get("format") == ONLINE_FORMAT
-
-
-def save_checkpoint(run_dir, st: OnlineState, keep: int = 2) -> Path:
-    root = _ckpt_dir(run_dir)
-    root.mkdir(parents=True, exist_ok=True)
-    name = f"ep_{st.episode:06d}"
-    tmp = root / f".tmp_{name}_{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    flat = dict(ckpt_lib._to_numpy({"agent": st.agent, "acting": st.acting_params}))
-    np.savez(tmp / "agent.npz", **{k.replace("/", "|"): v for k, v in flat.items()})
-    state = {"format": ONLINE_FORMAT, "episode": st.episode, "transitions": st.transitions, "updates": st.updates,
-             "robot_time_s": st.robot_time_s, "eval_robot_time_s": st.eval_robot_time_s, "wall_s": st.wall_s,
-             "configs": {"sac": st.sac_cfg.to_dict(), "mdp": st.mdp_cfg.to_dict(), "online": st.ocfg.to_dict()},
-             "mdp_config_hash": st.mdp_cfg.config_hash(), "info": st.info, "jax_version": jax.__version__}
-    (tmp / "state.json").write_text(json.dumps(state, indent=1, default=str))
-    final = root / name
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    latest_tmp = root / f".latest_{os.getpid()}"
-    latest_tmp.write_text(name)
-    os.replace(latest_tmp, root / "latest")
-    old = sorted(p for p in root.glob("ep_*") if p.is_dir() and p.name != name)
-    for p in old[:max(0, len(old) - (keep - 1))]:
-        shutil.rmtree(p, ignore_errors=True)
-    return final
-
-
-def load_checkpoint(path) -> OnlineState:
-    """The latest online checkpoint of `path` (a run directory or its `ckpt/`); clear errors on
-    missing or corrupt files."""
-    p = Path(path)
-    root = p if (p / "latest").is_file() else _ckpt_dir(p)
-    latest = root / "latest"
-    if not latest.is_file():
-        raise ckpt_lib.CheckpointError(f"no online checkpoint in {path} (missing {latest})")
-    d = root / latest.read_text().strip()
-    try:
-        state = json.loads((d / "state.json").read_text())
-        if state.get("format") != ONLINE_FORMAT:
-            raise ckpt_lib.CheckpointError(f"{d}: not an online checkpoint (format {state.get('format')!r})")
-        sac_cfg = sac.SACConfig.from_dict(state["configs"]["sac"])
-        mdp_cfg = mdp.MDPConfig.from_dict(state["configs"]["mdp"])
-        ocfg = OnlineConfig.from_dict(state["configs"]["online"])
-        with np.load(d / "agent.npz") as f:
-            flat = {k.replace("|", "/"): f[k] for k in f.files}
-    except ckpt_lib.CheckpointError:
-        raise
-    except Exception as e:
-        raise ckpt_lib.CheckpointError(f"corrupt online checkpoint {d}: {type(e).__name__}: {e}") from None
-    agent_shape = jax.eval_shape(lambda: sac.create_agent(jax.random.PRNGKey(0), sac_cfg))
-    template = {"agent": agent_shape, "acting": agent_shape.actor_params}
-    tree = ckpt_lib._fill(template, flat, d, "online agent")
-    return OnlineState(agent=tree["agent"], acting_params=tree["acting"], episode=int(state["episode"]),
-                       transitions=int(state["transitions"]), updates=int(state["updates"]),
-                       robot_time_s=float(state["robot_time_s"]), eval_robot_time_s=float(state["eval_robot_time_s"]),
-                       wall_s=float(state["wall_s"]), sac_cfg=sac_cfg, mdp_cfg=mdp_cfg, ocfg=ocfg,
-                       info=state.get("info", {}))
-
-
-def save_episode(run_dir, episode: int, res: EpisodeResult, metrics: dict) -> Path:
-    d = Path(run_dir) / "episodes"
-    d.mkdir(parents=True, exist_ok=True)
-    path = d / f"ep_{episode:06d}.npz"
-    tmp = d / f".tmp_ep_{episode:06d}_{os.getpid()}.npz"
-    lg = res.log
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **{f"tr_{k}": v for k, v in res.transitions.items()},
-                 q_ref=lg.q_ref, qd_ref=lg.qd_ref, q_obs=lg.q_obs, qd_obs=lg.qd_obs, q_cmd=lg.q_cmd, qd_cmd=lg.qd_cmd,
-                 n_reached=lg.n_reached, aborted=lg.aborted, abort_reason=lg.abort_reason,
-                 a_applied=res.a_applied, metrics=json.dumps(metrics, default=float))
-    os.replace(tmp, path)
-    return path
-
-
-def load_episode_transitions(path) -> dict:
-    with np.load(path) as f:
-        return {k[3:]: f[k] for k in f.files if k.startswith("tr_")}
-
-
-def rebuild_replay(run_dir, episodes: int, capacity: int, obs_size: int, action_size: int) -> HostReplay:
-    """The replay buffer of a run after `episodes` episodes, from its episode files (in order)."""
-    buf = HostReplay(capacity, obs_size, action_size)
-    d = Path(run_dir) / "episodes"
-    for e in range(episodes):
-        p = d / f"ep_{e:06d}.npz"
-        if not p.is_file():
-            raise ckpt_lib.CheckpointError(f"cannot rebuild the replay buffer: missing episode file {p}")
-        tr = load_episode_transitions(p)
-        if tr["reward"].size:
-            buf.add(Transition(**tr))
-    return buf
 
 
 # ------------------------------------------------------------------------------------------------
@@ -718,101 +398,3 @@ def trajectories_to_factor(sum_errors, baseline_sum_error: float, factor: float 
         return None
     bad = np.nonzero(~ok)[0]
     return int(bad[-1] + 2) if bad.size else 1
-
-
-# ------------------------------------------------------------------------------------------------
-# The learned coarse simulator as a robot (paper-protocol informed initialisation)
-# ------------------------------------------------------------------------------------------------
-
-
-class LearnedRobot:
-    """The neural coarse simulator behind the robot interface, so the online loop runs the
-    paper's informed initialisation protocol on it (one episode per trajectory, replay ratio 1).
-    Same reset (settle at [q_r(0), 0] for `settle_steps`), same safety abort (path tolerance,
-    limits, non-finite) as `envs.learned_env.LearnedEnv`."""
-
-    def __init__(self, model, settle_steps: int = 6, path_tolerance: float = 0.35, limit_margin: float = 0.02):
-        self.model = model
-        self.settle_steps = settle_steps
-        self.path_tolerance, self.limit_margin = path_tolerance, limit_margin
-        self._pred = jax.jit(model.predict)
-        self._p = None
-        self._stopped = True
-        self._t = 0.0
-
-    def reset(self, q0):
-        from srcp_jax.real_robot import Reading
-
-        q0 = np.asarray(q0, np.float64)
-        if q0.shape != (7,) or not np.all(np.isfinite(q0)):
-            raise ValueError(f"reset expects 7 finite joint positions, got {q0}")
-        p = np.concatenate([q0, np.zeros(7)]).astype(np.float32)
-        hold = p.copy()
-        for _ in range(self.settle_steps):
-            p = np.asarray(self._pred(jnp.asarray(p), jnp.asarray(hold)))
-        self._p, self._stopped, self._t = p, False, 0.0
-        return Reading(p[:7].astype(np.float64), p[7:].astype(np.float64), t=0.0)
-
-    def step(self, q_f, qd_f):
-        from srcp_jax.real_robot import Reading
-
-        if self._stopped:
-            raise RuntimeError("learned robot is stopped; call reset() first")
-        q_f = np.clip(np.asarray(q_f, np.float64), bf.Q_LOWER, bf.Q_UPPER)
-        qd_f = np.clip(np.asarray(qd_f, np.float64), -bf.QD_LIMIT, bf.QD_LIMIT)
-        f = np.concatenate([q_f, qd_f]).astype(np.float32)
-        p = np.asarray(self._pred(jnp.asarray(self._p), jnp.asarray(f)))
-        self._t += 0.05
-        q, qd = p[:7].astype(np.float64), p[7:].astype(np.float64)
-        if not np.all(np.isfinite(p)):
-            self._stopped = True
-            return Reading(self._p[:7].astype(np.float64), self._p[7:].astype(np.float64), True, "prediction diverged", self._t)
-        self._p = p
-        if np.any(np.abs(q - q_f) > self.path_tolerance):
-            self._stopped = True
-            return Reading(q, qd, True, "path tolerance", self._t)
-        if np.any((q < bf.Q_LOWER - self.limit_margin) | (q > bf.Q_UPPER + self.limit_margin)):
-            self._stopped = True
-            return Reading(q, qd, True, "joint limit", self._t)
-        return Reading(q, qd, t=self._t)
-
-    def safe_stop(self):
-        self._stopped = True
-
-
-class SafeSimRobot:
-    """A simulator with the robot interface (`reset`, `step` -> Reading) behind the real robot's
-    safety layer: path-tolerance and joint-limit aborts on the simulated link state, `safe_stop`.
-    Used for the physics-fitted coarse simulator (`physics_fit.PhysicsSim`) as a pretraining robot."""
-
-    def __init__(self, sim, path_tolerance: float = 0.35, limit_margin: float = 0.02):
-        self.sim = sim
-        self.path_tolerance, self.limit_margin = path_tolerance, limit_margin
-        self._stopped = True
-
-    def reset(self, q0):
-        rd = self.sim.reset(q0)
-        self._stopped = False
-        return rd
-
-    def step(self, q_f, qd_f):
-        from srcp_jax.real_robot import Reading
-
-        if self._stopped:
-            raise RuntimeError("simulated robot is stopped; call reset() first")
-        q_c = np.clip(np.asarray(q_f, np.float64), bf.Q_LOWER, bf.Q_UPPER)
-        rd = self.sim.step(q_f, qd_f)
-        if rd.aborted:
-            self._stopped = True
-            return rd
-        err = np.abs(rd.q - q_c)
-        if np.any(err > self.path_tolerance):
-            self._stopped = True
-            return Reading(rd.q, rd.qd, True, f"path tolerance: error {err.max():.3f} rad", rd.t)
-        if np.any((rd.q < bf.Q_LOWER - self.limit_margin) | (rd.q > bf.Q_UPPER + self.limit_margin)):
-            self._stopped = True
-            return Reading(rd.q, rd.qd, True, "joint limit", rd.t)
-        return rd
-
-    def safe_stop(self):
-        self._stopped = True

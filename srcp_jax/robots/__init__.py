@@ -1,0 +1,17 @@
+"""What the online loop drives as hardware, in one place: the `Robot` contract (`robots.base`) and
+the robots behind it.
+
+* `RealRobot`: the CPU MuJoCo "real robot" with hidden mismatch (`srcp_jax.real_robot`, where it
+  stays: it is what the hardware would replace);
+* `PhysicsSim`: the physics-fitted simulator (`robots.physics_sim`, fitted by
+  `srcp_jax.physics_fit`), and `SafeSimRobot`, any simulator behind the real robot's safety layer;
+* `LearnedRobot`: the learned coarse simulator (`robots.learned`).
+"""
+
+from srcp_jax.real_robot import Faults, RealRobot
+from srcp_jax.robots.base import Reading, Robot
+from srcp_jax.robots.learned import LearnedRobot
+from srcp_jax.robots.physics_sim import PhysicsSim
+from srcp_jax.robots.safe_sim import SafeSimRobot
+
+__all__ = ["Faults", "LearnedRobot", "PhysicsSim", "Reading", "RealRobot", "Robot", "SafeSimRobot"]
