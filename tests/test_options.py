@@ -57,6 +57,7 @@ def test_per_joint_bound_and_error_scale_factors():
         mdp.MDPConfig(a_max_scale_q=(1, 1, 1, 1, 1, 1, -1))
 
 
+@pytest.mark.slow
 def test_policy_step_of_a_position_only_agent():
     from srcp_jax import policy
 
@@ -90,6 +91,7 @@ def test_randomization_config_checks_and_round_trip():
         RandomizationConfig.from_dict({"payload": 1.0})
 
 
+@pytest.mark.slow
 def test_random_payload_slot_matches_a_fixed_payload_and_disturbance_reaches_link_dofs():
     """Without stepping the physics: the payload slot at 0.9 kg gives the gravity load of the arm
     built with a 0.9 kg payload, the nominal parameters hold it at 0 kg, and the disturbance
