@@ -1,5 +1,8 @@
 """Reproduce the paper end to end on the CPU real robot: Tables I-II, Fig. 3, Fig. 4, time to 2x.
 
+One file on purpose: the whole pipeline of one command (steps, reuse, tables, figures);
+its steps call library functions.
+
     python experiments/reproduce_paper.py --preset quick            # ~15 min on a 2-core CPU, 1 seed
     python experiments/reproduce_paper.py --preset full --jobs 9    # 3 seeds x 3 methods x 1000 trajectories
 

@@ -1,6 +1,9 @@
 """The SRCP MDP, written once: action bounds and scaling, the 4 Hz filter, the corrected
 reference and its limit clipping, the 112-element state, and the reward.
 
+One file on purpose: the MDP is written once (config, action path, state, reward,
+post-physics), so every backend calls the same functions.
+
 The MJX env, the learned-dynamics env and the CPU "real robot" loop all call these functions
 unchanged. Every function works on ONE environment with `jnp`, has no Python control flow on
 traced values (branches only on the static, hashable `MDPConfig`), and is vmappable. Jit them

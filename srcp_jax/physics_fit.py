@@ -1,6 +1,9 @@
 """Physics-based coarse simulator: the nominal flexible-arm model with its physical parameters fitted
 to real-robot data (beyond the paper, which only fits a neural forward model).
 
+One file on purpose: the fitted simulator's parameter space, simulator and fit share one
+parameterisation.
+
 Parameterisation (`ParamSpace`). Every free parameter is a *log-scale factor* x on a nominal
 `ArmParams` field (value = nominal * exp(x)), except the S1 spring reference, which is an additive
 shift in rad. Groups (all optional; `DEFAULT_GROUPS` frees them all):

@@ -1,5 +1,8 @@
 """Random reference trajectories for Baxter's left arm (paper, section "Experiments").
 
+One file on purpose: the generator, its feasibility checks and the cached standard sets
+share one config and version.
+
 The paper: "We cover the region Y in front and to the side of the robot with approximate dimensions
 of 1.4 x 0.7 x 1.0 m. Each trajectory is defined by a start and a goal plus 1-3 intermediate points.
 Each point represents a 6D end-effector pose and is drawn randomly from Y. An inverse kinematics

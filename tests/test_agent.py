@@ -1,6 +1,8 @@
 """Tests for srcp_jax.agents: Beta policy distribution, its fast sampler and implicit gradient, and
 the SAC update. Compiles are shared through module-level fixtures; batches stay small on CPU.
 
+One file on purpose: the SAC agent's tests share module fixtures (configs, compiled updates).
+
 Stated tolerances:
 * samples: KS p-value > 1e-3 against scipy.stats.beta, mean and variance within 5 standard errors
   (N = 200k per case, fixed seeds);

@@ -1,5 +1,8 @@
 """Policy distributions on the unit box [0, 1]^d, in the style of brax `training/distribution.py`.
 
+One file on purpose: both policy distributions and the Beta sampler's numerics (gamma
+sampler, implicit gradients, special functions) are tested together.
+
 Two distributions share one interface (`sample`, `sample_and_log_prob`, `log_prob`, `entropy`,
 `mode`, `mean`); `log_prob` and `entropy` sum over the last (action) axis:
 

@@ -1,5 +1,8 @@
 """Vectorised SAC pretraining: many envs, K seeds, collection + updates in ONE jitted call.
 
+One file on purpose: the jitted collection/update chunk, its state and the loop around it
+are one program (one compile).
+
 Environment interface (MJXEnv, ToyEnv, a learned-dynamics env later): attributes `obs_size`,
 `action_size`, `mdp_cfg`, `num_traj`, `bank_len` ((N,) valid points per bank trajectory) and the
 pure functions `reset(rng, traj=None) -> EnvState`, `step(state, u) -> EnvState`,
