@@ -22,7 +22,7 @@ from srcp_jax import provenance  # noqa: E402
 from srcp_jax import real_robot as rr  # noqa: E402
 from srcp_jax import trajectories as tr  # noqa: E402
 
-from srcp_jax.cli import non_negative_float, positive_int  # noqa: E402
+from srcp_jax.cli import HelpFormatter, non_negative_float, positive_int  # noqa: E402
 
 
 
@@ -122,16 +122,6 @@ def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "basel
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The description as written; each option's default after its help (options whose default
-    is None say in their help what the default is)."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.nargs == 0:
-            return action.help
-        return super()._get_help_string(action)
 
 
 def main(argv=None):

@@ -49,6 +49,7 @@ from srcp_jax.training import checkpoint as ckpt_lib  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
 from srcp_jax.cli import apply_overrides as cli_apply_overrides  # noqa: E402
+from srcp_jax.cli import HelpFormatter  # noqa: E402
 
 BASELINE_JSON = "results/baseline_error_stats.json"
 
@@ -134,14 +135,6 @@ def read_evals(run_dir) -> list[dict]:
     return [by_ep[k] for k in sorted(by_ep)]
 
 
-class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The description as written; each option's default after its help (flags, lists and options
-    whose default is None say in their help what the default is)."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.nargs == 0 or action.default == []:
-            return action.help
-        return super()._get_help_string(action)
 
 
 def build_parser():

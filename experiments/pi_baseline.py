@@ -37,6 +37,7 @@ from srcp_jax import provenance
 from srcp_jax import real_robot as rr
 from srcp_jax import trajectories as tr
 
+from srcp_jax import cli
 from srcp_jax.cli import gain_float, non_negative_float, non_negative_int, positive_int
 
 METHOD = "PI reference correction"
@@ -44,8 +45,7 @@ DEFAULT_KP_GRID = (0.0, 0.2, 0.4, 0.6)
 DEFAULT_KI_GRID = (0.0, 0.2, 0.4, 0.6, 0.8)
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
+_Formatter = cli.HelpFormatter
 
 
 class _Parser(argparse.ArgumentParser):

@@ -32,11 +32,11 @@ from srcp_jax import provenance
 from srcp_jax import real_robot as rr
 from srcp_jax import trajectories as tr
 
+from srcp_jax import cli
 from srcp_jax.cli import gain_float, non_negative_float, non_negative_int, positive_float, positive_int
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
+_Formatter = cli.HelpFormatter
 
 
 class _Parser(argparse.ArgumentParser):

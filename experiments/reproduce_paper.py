@@ -48,6 +48,7 @@ _T0 = time.perf_counter()
 import numpy as np  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from srcp_jax import cli  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 
 PRESETS = {
@@ -438,14 +439,7 @@ def plot_fig3(out, logs: dict, name="fig3_tracking.png"):
 # ------------------------------------------------------------------------------------------------
 
 
-class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The description as written; each option's default after its help (flags, lists and options
-    whose default is None say in their help what the default is)."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.nargs == 0 or action.default == []:
-            return action.help
-        return super()._get_help_string(action)
+HelpFormatter = cli.HelpFormatter  # re-exported: other scripts refer to it
 
 
 def _preset_default(key: str) -> str:

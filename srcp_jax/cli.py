@@ -138,3 +138,13 @@ def apply_pretrain_overrides(sac_cfg, pcfg, overrides, mdp_cfg=None, env_cfg=Non
     if full:
         return cfgs["sac"], cfgs["pretrain"], cfgs["mdp"], cfgs["env"], applied
     return cfgs["sac"], cfgs["pretrain"], applied
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The description as written; each option's default after its help (flags, lists and options
+    whose default is None say in their help what the default is). Shared by every CLI."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.nargs == 0 or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
