@@ -118,7 +118,7 @@ def main(argv=None):
     ap.add_argument("--runtime-steps", type=int, default=0,
                     help="also time this many control steps of one unbatched env per implementation")
     ap.add_argument("--smooth-reset", action="store_true",
-                    help="also the first --physics-steps entry with the session-7 MJX-stage reset")
+                    help="also the first --physics-steps entry with the MJX-stage reset used before 6d97af1")
     ap.add_argument("--physics-steps", nargs="+", default=["lean"], choices=physics_steps.PHYSICS_STEPS,
                     help="physics step(s) of the current env (envs/physics_steps.py); each is profiled")
     ap.add_argument("--out", default=None)

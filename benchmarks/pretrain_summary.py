@@ -11,7 +11,7 @@ null if never), compile_s, improvement_x (final, mean over seeds, and per seed),
 wall s, per-seed improvement), zero_shot_real_improvement_x (test set, payload 0 / 0.9).
 
 Rows already in --out whose `source` is not one of this call's --run are kept (the run folders of
-earlier sessions need not exist any more); a row with the same source is replaced.
+earlier runs need not exist any more); a row with the same source is replaced.
 """
 
 from __future__ import annotations
