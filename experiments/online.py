@@ -50,6 +50,7 @@ from srcp_jax.training import online  # noqa: E402
 
 from srcp_jax.cli import apply_overrides as cli_apply_overrides  # noqa: E402
 from srcp_jax.cli import HelpFormatter  # noqa: E402
+from srcp_jax.training.run_log import read_evals, read_metrics  # noqa: E402
 
 BASELINE_JSON = "results/baseline_error_stats.json"
 
@@ -108,33 +109,6 @@ class CSVLog:
 
     def close(self):
         self.evals.close()
-
-
-def read_metrics(run_dir) -> list[dict]:
-    path = os.path.join(run_dir, "metrics.csv")
-    if not os.path.exists(path):
-        return []
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    # a resumed run may have re-run an episode whose row was written before the kill: keep the last
-    by_ep = {}
-    for r in rows:
-        by_ep[int(r["episode"])] = r
-    return [by_ep[k] for k in sorted(by_ep)]
-
-
-def read_evals(run_dir) -> list[dict]:
-    path = os.path.join(run_dir, "evals.jsonl")
-    if not os.path.exists(path):
-        return []
-    with open(path) as fh:
-        recs = [json.loads(line) for line in fh if line.strip()]
-    by_ep = {}
-    for r in recs:
-        by_ep[int(r["episode"])] = r
-    return [by_ep[k] for k in sorted(by_ep)]
-
-
 
 
 def build_parser():

@@ -45,16 +45,10 @@ DEFAULT_KP_GRID = (0.0, 0.2, 0.4, 0.6)
 DEFAULT_KI_GRID = (0.0, 0.2, 0.4, 0.6, 0.8)
 
 
-_Formatter = cli.HelpFormatter
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage block
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(description=__doc__, formatter_class=_Formatter)
+    ap = cli.OneLineErrorParser(description=__doc__, formatter_class=cli.HelpFormatter)
     ap.add_argument("--gains", type=gain_float, nargs=2, metavar=("KP", "KI"), default=None,
                     help="use these gains and skip tuning")
     ap.add_argument("--kp-grid", type=gain_float, nargs="+", default=list(DEFAULT_KP_GRID), help="coarse k_p values")

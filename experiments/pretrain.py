@@ -157,14 +157,6 @@ def read_evals(out: str) -> list[dict]:
         return [json.loads(line) for line in fh if line.strip()]
 
 
-def read_evals(out: str) -> list[dict]:
-    path = os.path.join(out, "evals.jsonl")
-    if not os.path.exists(path):
-        return []
-    with open(path) as fh:
-        return [json.loads(line) for line in fh if line.strip()]
-
-
 # ------------------------------------------------------------------------------------------------
 # Arguments and configs
 # ------------------------------------------------------------------------------------------------

@@ -36,16 +36,10 @@ from srcp_jax import cli
 from srcp_jax.cli import gain_float, non_negative_float, non_negative_int, positive_float, positive_int
 
 
-_Formatter = cli.HelpFormatter
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage block
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(description=__doc__, formatter_class=_Formatter)
+    ap = cli.OneLineErrorParser(description=__doc__, formatter_class=cli.HelpFormatter)
     what = ap.add_mutually_exclusive_group(required=True)
     what.add_argument("--policy", default=None, help="checkpoint of a trained agent (online ckpt/ or pretraining)")
     what.add_argument("--pi", type=gain_float, nargs=2, metavar=("KP", "KI"), default=None, help="probe the PI law")

@@ -21,16 +21,8 @@ Timing of learning (`OnlineConfig.update_timing`):
     learning; the acting actor is swapped only between episodes. Missed deadlines and inference
     latency are reported.
 
-Flags all the way to the critic target: `terminal` = the robot's safety abort (path tolerance,
-joint limit, divergence): no bootstrap; `truncated` = the trajectory's end, or an episode ended by
-a fault that is not the policy's doing (encoder readings missing for more than
-`max_missing_readings` steps, a robot exception): bootstrapped.
-
-Faults: a non-finite reading holds the last valid observation (counted); too many in a row stop
-the robot (`safe_stop`) and end the episode; a non-finite command (impossible after
-`mdp.apply_action`, checked anyway) is replaced by the uncorrected reference point; every command
-is within the joint / velocity limits and |q_f - q_r| <= a_max (the MDP's filter and clip).
-The loop never raises on robot faults: the episode is recorded as aborted with its reason.
+The terminal / truncated flags and the handling of robot faults are those of one episode:
+`srcp_jax/training/episode.py`. The loop never raises on robot faults.
 
 Persistence (run directory): `episodes/ep_XXXXXX.npz` (transitions + the episode log, written
 when an episode ends: no collected data is ever lost), `ckpt/ep_XXXXXX/{agent.npz,state.json}`
