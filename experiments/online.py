@@ -55,9 +55,6 @@ from srcp_jax.training.run_log import read_evals, read_metrics  # noqa: E402
 BASELINE_JSON = "results/baseline_error_stats.json"
 
 
-def apply_overrides(pairs, cfgs: dict):
-    """cfgs: prefix -> dataclass instance; returns the updated dict (cli_types.apply_overrides)."""
-    return cli_apply_overrides(pairs, cfgs)[0]
 
 
 def parse_faults(items) -> Faults:
@@ -265,7 +262,7 @@ def _main(ap, args):
     try:
         ocfg = online.OnlineConfig(episodes=args.episodes, seed=args.seed, timing=args.timing,
                                    eval_every=args.eval_every, eval_trajectories=args.eval_trajectories)
-        cfgs = apply_overrides(args.override, {"online": ocfg, "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()})
+        cfgs, applied = cli_apply_overrides(args.override, {"online": ocfg, "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()})
     except ValueError as e:
         ap.error(_one_line(e))
     ocfg, sac_cfg, mdp_cfg = cfgs["online"], cfgs["sac"], cfgs["mdp"]
@@ -306,7 +303,8 @@ def _main(ap, args):
             ap.error("mdp.* overrides are not allowed with --init checkpoint: the checkpoint's MDP config is used")
         try:
             agent, ck_mdp, info = online.init_agent("checkpoint", sac_cfg, args.seed, args.init_checkpoint,
-                                                    args.init_seed_index, args.keep_optimizer, args.keep_lr_phase)
+                                                    args.init_seed_index, args.keep_optimizer, args.keep_lr_phase,
+                                                    explicit={k.split(".", 1)[1] for k in applied if k.startswith("sac.")})
         except Exception as e:  # noqa: BLE001 (missing, damaged or foreign directory: one line, no traceback)
             fail(f"cannot load --init-checkpoint {args.init_checkpoint}: {e}")
         mdp_cfg = ck_mdp

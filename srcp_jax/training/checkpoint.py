@@ -337,6 +337,9 @@ def load_agent(directory: PathLike, seed_index: int = 0, *, step: Optional[int] 
 
 _NETWORK_FIELDS = ("obs_size", "action_size", "actor_hidden_sizes", "critic_hidden_sizes", "num_critics", "policy",
                    "beta_param_min", "beta_param_scale", "tanh_gaussian_min_std")
+# The SAC objective a checkpoint was trained for; fine-tuning keeps it unless the user overrides a
+# field (a pretrained temperature only fits the target entropy it was tuned against).
+OBJECTIVE_FIELDS = ("target_entropy", "target_entropy_concentration", "discount", "reward_scale")
 
 
 class Handoff(NamedTuple):

@@ -47,7 +47,7 @@ import dataclasses
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Collection, Optional
 
 import jax
 import jax.numpy as jnp
@@ -95,9 +95,12 @@ def resolve_sac_config(sac_cfg: sac.SACConfig, ocfg: OnlineConfig, mean_episode_
 
 
 def init_agent(kind: str, sac_cfg: sac.SACConfig, seed: int, checkpoint: Optional[str] = None, seed_index: int = 0,
-               keep_optimizer: bool = False, keep_lr_phase: bool = False):
+               keep_optimizer: bool = False, keep_lr_phase: bool = False, explicit: Collection[str] = ()):
     """(agent, mdp_cfg or None, info) for init kind 'random' | 'checkpoint' (a pretraining or
-    online checkpoint: actor, critics, targets, alpha carried by `checkpoint.handoff`)."""
+    online checkpoint: actor, critics, targets, alpha carried by `checkpoint.handoff`). From a
+    checkpoint the networks and the objective (`checkpoint.OBJECTIVE_FIELDS`: target entropy,
+    discount, reward scale) are the checkpoint's, except objective fields named in `explicit`
+    (the SACConfig fields the user set); the loop fields (batch, lr, replay) are `sac_cfg`'s."""
     if kind == "random":
         return sac.create_agent(jax.random.PRNGKey(seed), sac_cfg), None, {"init": "random"}
     if kind != "checkpoint":
@@ -105,12 +108,14 @@ def init_agent(kind: str, sac_cfg: sac.SACConfig, seed: int, checkpoint: Optiona
     if not checkpoint:
         raise ValueError("init='checkpoint' needs a checkpoint path")
     pre, mdp_cfg = policy_lib.load_agent_any(checkpoint, seed_index)
-    cfg = dataclasses.replace(sac_cfg, **{k: getattr(pre.cfg, k) for k in ckpt_lib._NETWORK_FIELDS})
+    carried = [k for k in ckpt_lib.OBJECTIVE_FIELDS if k not in explicit]
+    cfg = dataclasses.replace(sac_cfg, **{k: getattr(pre.cfg, k) for k in (*ckpt_lib._NETWORK_FIELDS, *carried)})
     h = ckpt_lib.handoff(pre, keep_optimizer=keep_optimizer, keep_lr_phase=keep_lr_phase, cfg=cfg,
                          rng=jax.random.PRNGKey(seed))
     return h.agent, mdp_cfg, {"init": "checkpoint", "checkpoint": str(checkpoint), "seed_index": seed_index,
                               "keep_optimizer": keep_optimizer, "keep_lr_phase": keep_lr_phase,
-                              "pretrained_alpha": float(pre.alpha)}
+                              "pretrained_alpha": float(pre.alpha),
+                              "objective_from_checkpoint": {k: getattr(pre.cfg, k) for k in carried}}
 
 
 class OnlineTrainer:
