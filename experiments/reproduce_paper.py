@@ -51,16 +51,26 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 from srcp_jax import cli  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
 
+# The best shipped policy (models/, experiments/ship_policy.py): the quick preset's 'shipped' and
+# 'shipped_ft' methods start from it.
+BEST_MODEL = "models/srcp_plus_pretrained_zero_shot_cpu"
+# The PI reference-correction baselines (experiments/pi_baseline.py; gains tuned on training
+# trajectories only): a column in every table.
+PI_JSONS = ("results/pi_baseline/pi_baseline.json", "results/pi_baseline/pi_baseline_robust.json")
 PRESETS = {
-    # quick: the whole pipeline on a 2-core CPU in about 15 minutes (1 seed, fewer trajectories)
-    "quick": dict(seeds=1, episodes=400, methods="random,informed", test_n=30, record_n=60, fit_epochs=600,
-                  ii_episodes=150, eval_every=100, eval_trajectories=5, jobs=2, extra_hidden_seed=1),
+    # quick: a 2-core CPU in under 15 minutes: the best shipped policy zero-shot and after a short
+    # online fine-tune on the real robot, next to the baseline and the PI baselines (1 seed)
+    "quick": dict(seeds=1, episodes=400, methods="shipped,shipped_ft", test_n=30, record_n=60, fit_epochs=600,
+                  ii_episodes=150, eval_every=50, eval_trajectories=5, jobs=2, extra_hidden_seed=1, ft_episodes=100),
     # full: the paper's protocol (3 seeds, 1000 real trajectories, 100 test trajectories)
     "full": dict(seeds=3, episodes=1000, methods="random,informed,mjx", test_n=100, record_n=200,
-                 fit_epochs=3000, ii_episodes=500, eval_every=50, eval_trajectories=10, jobs=9, extra_hidden_seed=1),
+                 fit_epochs=3000, ii_episodes=500, eval_every=50, eval_trajectories=10, jobs=9, extra_hidden_seed=1,
+                 ft_episodes=1000),
 }
 PAYLOADS = (0.0, 0.9)
-LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+MJX-pretrained"}
+LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+MJX-pretrained",
+          "shipped": "B+shipped policy, zero-shot", "shipped_ft": "B+shipped policy, fine-tuned online"}
+TRAINED = ("random", "informed", "mjx", "shipped_ft")  # methods with online runs (seeds); 'shipped' has none
 MEAN_LABEL = " (Beta mean; beyond the paper)"  # suffix of the --mean-inference columns
 
 
@@ -197,7 +207,11 @@ def eval_worker(spec: dict) -> dict:
         robot = RealRobot(hidden_seed=spec["hidden_seed"], payload_kg=spec["payload"],
                           controller=ctl.ControllerConfig(kind=spec.get("controller", "id")))
     ee = ev.EEKinematics()
-    step_fn = None
+    step_fn = corrector = None
+    if spec.get("pi"):
+        from srcp_jax import pi_law
+
+        corrector = pi_law.PICorrector(spec["pi"]["kp"], spec["pi"]["ki"], mdp.MDPConfig())
     if spec.get("policy"):
         agent, mdp_cfg = policy_lib.load_agent_any(spec["policy"])
         step_fn = policy_lib.make_policy_step(agent.cfg, mdp_cfg, spec.get("inference", "mode"))
@@ -208,7 +222,7 @@ def eval_worker(spec: dict) -> dict:
         L = int(test.lengths[i])
         q, qd = test.q[i, :L], test.qd[i, :L]
         if step_fn is None:
-            log = ev.run_reference(robot, q, qd, None)
+            log = ev.run_reference(robot, q, qd, corrector)
             s = ev.smoothness(log)
         else:
             res = online.run_episode(robot, step_fn, mdp_cfg, agent.actor_params, q, qd, jax.random.PRNGKey(0))
@@ -317,8 +331,9 @@ def _curves(run_dirs: list[str], key: str, window: int = 10):
 # One colour per controller in every panel of Fig. 3 and Fig. 4 (matplotlib's tab10 hues, each used
 # once); the reference is black. A label without an entry gets the next unused spare colour.
 COLORS = {"reference": "black", "baseline": "tab:red", LABELS["random"]: "tab:blue",
-          LABELS["informed"]: "tab:green", LABELS["mjx"]: "tab:purple"}
-_SPARE_COLORS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+          LABELS["informed"]: "tab:green", LABELS["mjx"]: "tab:purple", LABELS["shipped"]: "tab:olive",
+          LABELS["shipped_ft"]: "tab:cyan"}
+_SPARE_COLORS = ("tab:orange", "tab:brown", "tab:pink", "tab:gray")
 SMOOTH_WINDOW = 10  # episodes of Fig. 4's trailing moving mean
 II_LABEL = LABELS["informed"] + ": pretraining in the learned sim"
 
@@ -460,7 +475,16 @@ def build_parser():
     ap.add_argument("--episodes", type=int, default=None,
                     help="training trajectories on the real robot per run (" + _preset_default("episodes") + ")")
     ap.add_argument("--methods", default=None,
-                    help="comma list of random, informed, mjx (" + _preset_default("methods") + ")")
+                    help="comma list of random, informed, mjx (the paper's methods), shipped (--model evaluated "
+                         "as it is), shipped_ft (--model fine-tuned online for --ft-episodes) ("
+                         + _preset_default("methods") + ")")
+    ap.add_argument("--model", default=BEST_MODEL,
+                    help="a shipped policy (models/<name>, or its ckpt/) for the methods shipped and shipped_ft")
+    ap.add_argument("--ft-episodes", type=int, default=None,
+                    help="real-robot trajectories of the shipped_ft fine-tune (" + _preset_default("ft_episodes") + ")")
+    ap.add_argument("--pi-json", action="append", default=None,
+                    help="PI baseline results (experiments/pi_baseline.py) whose tuned gains are evaluated as "
+                         "columns, repeatable (default: " + ", ".join(PI_JSONS) + "; 'none': no PI column)")
     ap.add_argument("--test-n", type=int, default=None, help="test trajectories (" + _preset_default("test_n") + ")")
     ap.add_argument("--record-n", type=int, default=None,
                     help="real trajectories recorded for the coarse simulator (" + _preset_default("record_n") + ")")
@@ -537,7 +561,27 @@ def main(argv=None):
         if n_pre < int(cfg["seeds"]):
             print(f"--mjx-checkpoint has {n_pre} seed(s): online seeds {list(mjx_seed_index)} start from pretrained "
                   f"seed indices {list(mjx_seed_index.values())}")
-    for k in ("seeds", "episodes", "test_n", "record_n", "fit_epochs", "ii_episodes", "jobs", "eval_trajectories"):
+    model_ckpt = None
+    if {"shipped", "shipped_ft"} & set(methods):
+        model_ckpt = args.model if os.path.isfile(os.path.join(args.model, "latest")) else os.path.join(args.model, "ckpt")
+        if not os.path.isfile(os.path.join(ROOT, model_ckpt, "latest")):
+            ap.error(f"--model {args.model}: no shipped policy there (expected {model_ckpt}/latest; see models/)")
+        model_ckpt = os.path.join(ROOT, model_ckpt)
+    pi_cols = []  # (tag, label, gains)
+    for path in (PI_JSONS if args.pi_json is None else [p for p in args.pi_json if p != "none"]):
+        try:
+            with open(os.path.join(ROOT, path)) as fh:
+                pj = json.load(fh)
+            g = {"kp": float(pj["gains"]["kp"]), "ki": float(pj["gains"]["ki"])}
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            ap.error(f"--pi-json {path}: cannot read the tuned gains ({type(e).__name__}: {e})")
+        tuned = pj.get("tuning", {}).get("payload_kg", 0.0)
+        tuned = ", ".join(f"{float(x):g}" for x in (tuned if isinstance(tuned, list) else [tuned]))
+        tag = f"pi_kp{g['kp']:g}_ki{g['ki']:g}"
+        if tag not in [t for t, _, _ in pi_cols]:
+            pi_cols.append((tag, f"PI (k_p {g['kp']:g}, k_i {g['ki']:g}; tuned at {tuned} kg)", g))
+    for k in ("seeds", "episodes", "test_n", "record_n", "fit_epochs", "ii_episodes", "jobs", "eval_trajectories",
+              "ft_episodes"):
         if int(cfg[k]) <= 0:
             ap.error(f"--{k.replace('_', '-')} must be positive, got {cfg[k]}")
     # The commit of the tree as this command found it: the pipeline's own writes (e.g. into a tracked
@@ -625,10 +669,13 @@ def main(argv=None):
 
     # ---- 2. online fine-tuning on the real robot --------------------------------------------------
     jobs = []
+    n_episodes = {m: cfg["ft_episodes"] if m == "shipped_ft" else cfg["episodes"] for m in methods}
     for m in methods:
+        if m not in TRAINED:
+            continue
         for s in range(cfg["seeds"]):
             rd = os.path.join(work, "runs", f"{m}_s{s}")
-            cmd = ["experiments/online.py", "--episodes", str(cfg["episodes"]), "--seed", str(s),
+            cmd = ["experiments/online.py", "--episodes", str(n_episodes[m]), "--seed", str(s),
                    "--hidden-seed", str(args.hidden_seed), "--eval-every", str(cfg["eval_every"]),
                    "--eval-trajectories", str(cfg["eval_trajectories"]), "--run-dir", rd, "--resume", "--no-tqdm",
                    "--cache-dir", args.cache_dir] + list(args.online_arg)
@@ -637,16 +684,19 @@ def main(argv=None):
             elif m == "mjx":
                 cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
                         "--init-seed-index", str(mjx_seed_index[s])]
+            elif m == "shipped_ft":
+                cmd += ["--init", "checkpoint", "--init-checkpoint", model_ckpt]
             done = _run_summary(rd)
-            if done is not None and done.get("episodes", 0) >= cfg["episodes"]:
+            if done is not None and done.get("episodes", 0) >= n_episodes[m]:
                 reuse(f"online_{m}_s{s}_s", f"the finished online run {rd} ({done['episodes']} episodes)",
                       done.get("wallclock_s"))
             else:
                 jobs.append((m, s, rd, cmd, os.path.join(work, "logs", f"online_{m}_s{s}.log")))
-    stage(f"online fine-tuning: {len(jobs)} runs of {cfg['episodes']} trajectories, {cfg['jobs']} in parallel"
+    stage(f"online fine-tuning: {len(jobs)} runs ({', '.join(f'{m}: {n_episodes[m]}' for m in methods if m in TRAINED)} "
+          f"trajectories each), {cfg['jobs']} in parallel"
           + (f"; progress every {args.progress_every:g} s, logs in {os.path.join(work, 'logs')}" if jobs else ""))
     with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as pool:
-        futs = {pool.submit(progress.run, f"{m}_s{s}", rd, cfg["episodes"], cmd, log, f"online {m} seed {s}",
+        futs = {pool.submit(progress.run, f"{m}_s{s}", rd, n_episodes[m], cmd, log, f"online {m} seed {s}",
                             child_env): (m, s) for m, s, rd, cmd, log in jobs}
         for f in cf.as_completed(futs):
             m, s = futs[f]
@@ -667,7 +717,15 @@ def main(argv=None):
             if hs == args.hidden_seed:
                 for kind in ("position_pd", "velocity_pd"):
                     specs.append(dict(base, name=f"{kind}_h{hs}_p{p:g}", controller=kind))
+            for tag, _, g in pi_cols:
+                specs.append(dict(base, name=f"{tag}_h{hs}_p{p:g}", controller="id", pi=g))
             for m in methods:
+                if m == "shipped":  # one deterministic policy: one evaluation, whatever the seeds
+                    specs.append(dict(base, name=f"shipped_s0_h{hs}_p{p:g}", policy=model_ckpt))
+                    if args.mean_inference and hs == args.hidden_seed:
+                        specs.append(dict(base, name=f"shipped_s0_h{hs}_p{p:g}_mean", inference="mean",
+                                          policy=model_ckpt))
+                    continue
                 for s in range(cfg["seeds"]):
                     specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}",
                                       policy=os.path.join(work, "runs", f"{m}_s{s}", "ckpt")))
@@ -725,7 +783,10 @@ def main(argv=None):
             ilc = json.load(fh)
     from srcp_jax import evaluation as ev
 
-    tables, summary_methods = [], {}
+    def seeds_of(m):
+        return [0] if m == "shipped" else list(range(cfg["seeds"]))
+
+    tables, summary_methods, summary_pi = [], {}, {}
     for p in PAYLOADS:
         cols = {"baseline (ID)": pooled([evals[f"baseline_h{hs}_p{p:g}"]]),
                 "position PD": pooled([evals[f"position_pd_h{hs}_p{p:g}"]]),
@@ -736,12 +797,14 @@ def main(argv=None):
                 if abs(float(e.get("payload_kg", -1)) - p) < 1e-9 and int(e.get("hidden_seed", hs)) == hs:
                     ilc_entry = dict(e, source=args.ilc_json)
                     cols[ilc_label(e)] = e
+        for tag, label, _ in pi_cols:
+            cols[label] = pooled([evals[f"{tag}_h{hs}_p{p:g}"]])
         for m in methods:
-            cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in range(cfg["seeds"])])
+            cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in seeds_of(m)])
         if args.mean_inference:
             for m in methods:
                 cols[LABELS[m] + MEAN_LABEL] = pooled(
-                    [evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in range(cfg["seeds"])])
+                    [evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in seeds_of(m)])
         base_sum, base_ee = cols["baseline (ID)"]["sum_error_1e-2rad"], cols["baseline (ID)"]["ee_error_cm"]
         tables.append(payload_heading(p, hs, cfg["test_n"], cfg["seeds"], ilc_entry) + "\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
                       + ev.format_table1(cols) + "\n\nTable II: EE position error, cm\n\n" + ev.format_table2(cols))
@@ -755,41 +818,67 @@ def main(argv=None):
                           f"{sm.get('fraction_clipped', float('nan')):.3f} | {sm.get('max_correction_rad', 0):.3f} | "
                           f"{c.get('aborts_per_100', float('nan')):.1f} |")
         tables.append("Smoothness and safety (commanded reference)\n\n" + "\n".join(smooth))
+        hs2 = hidden_seeds[1] if len(hidden_seeds) > 1 else None
+
+        def other_seed(names):  # the same controller on the other hidden seed
+            b2 = evals[f"baseline_h{hs2}_p{p:g}"]["sum_error_1e-2rad"]
+            c2 = pooled([evals[n] for n in names])
+            return {"hidden_seed": hs2, "improvement_x": b2 / c2["sum_error_1e-2rad"],
+                    "sum_error_1e-2rad": c2["sum_error_1e-2rad"], "baseline_sum_error_1e-2rad": b2}
+
+        for tag, label, g in pi_cols:
+            e = summary_pi.setdefault(tag, {"label": label, "gains": g})
+            e[f"payload_{p:g}"] = {**method_summary(cols[label], base_sum, base_ee),
+                                   "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee}
+            if hs2 is not None:
+                e[f"payload_{p:g}"]["other_hidden_seed"] = other_seed([f"{tag}_h{hs2}_p{p:g}"])
         for m in methods:
             c = cols[LABELS[m]]
-            runs = [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
-            sums = [json.load(open(os.path.join(r, "summary.json"))) for r in runs]
             entry = summary_methods.setdefault(m, {"label": LABELS[m]})
             entry[f"payload_{p:g}"] = {**method_summary(c, base_sum, base_ee),
-                                       "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee}
-            entry["trajectories_to_2x"] = [x["trajectories_to_2x"] for x in sums]
-            entry["robot_minutes_to_2x"] = [x["robot_minutes_to_2x"] for x in sums]
-            entry["wallclock_s"] = [x["wallclock_s"] for x in sums]
-            entry["real_time_factor"] = [x["real_time_factor"] for x in sums]
-            entry["final_alpha"] = [x["final_alpha"] for x in sums]
+                                       "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee,
+                                       # Σ error of the method over the PI baseline's (< 1: better than PI)
+                                       "sum_error_over_pi": {tag: c["sum_error_1e-2rad"] / cols[label]["sum_error_1e-2rad"]
+                                                             for tag, label, _ in pi_cols}}
             entry["inference_latency_ms_mean"] = c.get("inference_latency_ms_mean")
+            if m == "shipped":
+                entry["model"] = os.path.relpath(model_ckpt, ROOT)
+            if m in TRAINED:
+                runs = [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
+                sums = [json.load(open(os.path.join(r, "summary.json"))) for r in runs]
+                entry["online_episodes"] = n_episodes[m]
+                if m == "shipped_ft":
+                    entry["model"] = os.path.relpath(model_ckpt, ROOT)
+                entry["trajectories_to_2x"] = [x["trajectories_to_2x"] for x in sums]
+                entry["robot_minutes_to_2x"] = [x["robot_minutes_to_2x"] for x in sums]
+                entry["wallclock_s"] = [x["wallclock_s"] for x in sums]
+                entry["real_time_factor"] = [x["real_time_factor"] for x in sums]
+                entry["final_alpha"] = [x["final_alpha"] for x in sums]
             if args.mean_inference:
                 entry[f"payload_{p:g}"]["mean_inference"] = method_summary(cols[LABELS[m] + MEAN_LABEL], base_sum, base_ee)
-            if len(hidden_seeds) > 1:
-                hs2 = hidden_seeds[1]
-                b2 = evals[f"baseline_h{hs2}_p{p:g}"]["sum_error_1e-2rad"]
-                c2 = pooled([evals[f"{m}_s{s}_h{hs2}_p{p:g}"] for s in range(cfg["seeds"])])
-                entry[f"payload_{p:g}"]["other_hidden_seed"] = {"hidden_seed": hs2, "improvement_x": b2 / c2["sum_error_1e-2rad"],
-                                                                "sum_error_1e-2rad": c2["sum_error_1e-2rad"],
-                                                                "baseline_sum_error_1e-2rad": b2}
+            if hs2 is not None:
+                entry[f"payload_{p:g}"]["other_hidden_seed"] = other_seed(
+                    [f"{m}_s{s}_h{hs2}_p{p:g}" for s in seeds_of(m)])
+    if model_ckpt is not None:
+        tables.insert(0, f"Shipped policy: {os.path.relpath(model_ckpt, ROOT)}"
+                      + (f"; '{LABELS['shipped_ft']}': {n_episodes['shipped_ft']} real-robot training trajectories "
+                         f"from it, {cfg['seeds']} seed(s)" if "shipped_ft" in methods else ""))
     md = "\n\n".join(tables)
     with open(os.path.join(out, "tables.md"), "w") as fh:
         fh.write(md + "\n")
     base_train = evals[f"baseline_h{hs}_p0"]
-    run_groups = {LABELS[m]: [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])] for m in methods}
+    run_groups = {LABELS[m]: [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
+                  for m in methods if m in TRAINED}
     curves = plot_fig4(out, run_groups, ii_runs,
                        {"sum": base_train["sum_error_1e-2rad"], "vel": float(np.sum(base_train["per_joint_vel_error"]))})
     logs = {"baseline": evals[f"baseline_h{hs}_p0"]["plot_log"]}
+    for tag, label, _ in pi_cols[:1]:
+        logs[label] = evals[f"{tag}_h{hs}_p0"]["plot_log"]
     for m in methods:
         logs[LABELS[m]] = evals[f"{m}_s0_h{hs}_p0"]["plot_log"]
     plot_fig3(out, logs)
     ledger.save()
-    summary = {"preset": args.preset, "config": cfg, "methods": summary_methods,
+    summary = {"preset": args.preset, "config": cfg, "methods": summary_methods, "pi_baselines": summary_pi,
                # each step's time when it was computed (kept when a rerun reuses it; null: not recorded)
                "timings_s": ledger.steps, "reused": ledger.this["reused"],
                "wallclock_total_s": ledger.total_s(), "wallclock_this_invocation_s": time.perf_counter() - _T0,
@@ -803,13 +892,13 @@ def main(argv=None):
         bar.close()
     print(md)
     print("\nmethod | payload | Σ error (1e-2 rad) [95% CI] | improvement | EE improvement | to 2x (traj)")
-    for m, e in summary_methods.items():
+    for m, e in list(summary_pi.items()) + list(summary_methods.items()):
         for p in PAYLOADS:
             x = e[f"payload_{p:g}"]
             ci = x["sum_error_1e-2rad"]["ci95"]
             print(f"{e['label']} | {p:g} kg | {x['sum_error_1e-2rad']['mean']:.2f}"
                   f"{'' if ci is None else f' ± {ci:.2f}'} | {x['improvement_x']:.2f}x | {x['ee_improvement_x']:.2f}x | "
-                  f"{e['trajectories_to_2x']}")
+                  f"{e.get('trajectories_to_2x', '-')}")
     if reused_msgs:
         print(f"reused from earlier invocations (their original timings kept in {out}/timings.json): "
               + "; ".join(reused_msgs))

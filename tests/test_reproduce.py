@@ -67,7 +67,8 @@ def test_pipeline_end_to_end_tiny_and_notebooks(tmp_path):
     cmd = [sys.executable, str(ROOT / "experiments" / "reproduce_paper.py"), "--preset", "quick", "--episodes", "3",
            "--ii-episodes", "3", "--test-n", "2", "--eval-every", "0", "--eval-trajectories", "1", "--jobs", "2",
            "--coarse-sim", str(ROOT / "models" / "coarse_sim_h0_p0"), "--out", str(out), "--runs-dir", str(work),
-           "--online-arg=--max-train-length=80", "--online-arg=--train-trajectories=16", "--mean-inference", "--no-tqdm"]
+           "--online-arg=--max-train-length=80", "--online-arg=--train-trajectories=16", "--mean-inference", "--no-tqdm",
+           "--methods", "random,informed,shipped,shipped_ft", "--ft-episodes", "2"]
     r = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
                        timeout=1200)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -80,9 +81,20 @@ def test_pipeline_end_to_end_tiny_and_notebooks(tmp_path):
         assert mi["improvement_x"] == pytest.approx(x["baseline_sum_error_1e-2rad"] / mi["sum_error_1e-2rad"]["mean"])
         assert 0.0 <= mi["smoothness"]["fraction_at_bound"] <= 1.0
         assert x["vel_error_sum_rad_s"] > 0
+    # the PI baselines: the tuned gains of the committed results, a column in every table and summary.json
+    pis = s["pi_baselines"]
+    assert set(pis) == {"pi_kp0.3_ki0.5", "pi_kp0.4_ki0.3"} and pis["pi_kp0.4_ki0.3"]["gains"] == {"kp": 0.4, "ki": 0.3}
+    for m in ("random", "shipped", "shipped_ft"):
+        x = s["methods"][m]["payload_0.9"]
+        pi = pis["pi_kp0.3_ki0.5"]["payload_0.9"]["sum_error_1e-2rad"]["mean"]
+        assert x["sum_error_over_pi"]["pi_kp0.3_ki0.5"] == pytest.approx(x["sum_error_1e-2rad"]["mean"] / pi)
+        assert x["other_hidden_seed"]["hidden_seed"] == 1
+    assert s["methods"]["shipped"]["payload_0"]["sum_error_1e-2rad"]["n_seeds"] == 1
+    assert s["methods"]["shipped_ft"]["online_episodes"] == 2 and "trajectories_to_2x" not in s["methods"]["shipped"]
     for f in ("tables.md", "fig3_tracking.png", "fig4_learning_curves.png"):
         assert (out / f).stat().st_size > 0
     md = (out / "tables.md").read_text()
     assert "Table I" in md and "B+SRCP+InformedInit" in md and "B+SRCP (Beta mean; beyond the paper)" in md and "position PD" in md and "velocity PD" in md
+    assert "PI (k_p 0.4, k_i 0.3; tuned at 0, 0.9 kg)" in md and "B+shipped policy, fine-tuned online" in md
     _exec_notebook(ROOT / "notebooks" / "reproduce_paper.ipynb", {"SRCP_RESULTS": str(out)})
     _exec_notebook(ROOT / "notebooks" / "baseline_eval.ipynb", {})
