@@ -29,9 +29,11 @@ import time
 
 import numpy as np
 
+from srcp_jax import cli
+from srcp_jax import provenance
+from srcp_jax.eval_jobs import evaluate_spec, pooled
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-import reproduce_paper as rp  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
 
 VARIANTS = {
     "default": ([], "paper defaults (γ 0.85, 4 Hz filter, Δp + history, L1, ω 0.75, Beta)"),
@@ -54,7 +56,7 @@ VARIANTS = {
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=rp.HelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=cli.HelpFormatter)
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma list; 'default' is always added")
     ap.add_argument("--seeds", type=int, default=3, help="training seeds per variant")
     ap.add_argument("--episodes", type=int, default=300, help="training trajectories per run")
@@ -103,7 +105,7 @@ def main(argv=None):
     trj.standard_set("test", cache_dir=args.cache_dir)
     base_spec = {"n": 20, "cache_dir": args.cache_dir, "hidden_seed": 0, "payload": 0.0, "controller": "id",
                  "learned_model": learned, "plot_index": -1}  # no Fig. 3 logs in the ablation JSON
-    base = rp.eval_worker(dict(base_spec, n=args.test_n))
+    base = evaluate_spec(dict(base_spec, n=args.test_n))
     base_sum = base["sum_error_1e-2rad"]
 
     jobs, reused = [], []
@@ -130,7 +132,9 @@ def main(argv=None):
     say(f"baseline Σ on the training robot {base_sum:.2f}; {len(jobs)} runs of {args.episodes} episodes, "
         f"{args.jobs} in parallel, logs in {os.path.join(work, 'logs')}"
         + (f"; reusing {len(reused)} finished runs in {work}: {', '.join(reused)}" if reused else ""))
-    progress = rp.RunProgress(say, args.progress_every)
+    from srcp_jax.training import run_log
+
+    progress = run_log.RunProgress(say, args.progress_every, root=ROOT)
     with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futs = {pool.submit(progress.run, f"{v}_s{s}", rd, args.episodes, cmd, log, f"{v} seed {s}"): (v, s)
                 for v, s, rd, cmd, log in jobs}
@@ -161,7 +165,7 @@ def main(argv=None):
         say(f"reusing {len(specs) - len(todo)} of {len(specs)} evaluations in {os.path.join(out, 'eval')} "
             "(same spec and checkpoint)")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
-        for sp, res in zip(todo, pool.map(rp.eval_worker, todo)):
+        for sp, res in zip(todo, pool.map(evaluate_spec, todo)):
             provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
     ev = {sp["name"]: json.load(open(os.path.join(out, "eval", sp["name"] + ".json"))) for sp in specs}
     base_real = ev.get("baseline_real", {}).get("sum_error_1e-2rad")
@@ -170,7 +174,7 @@ def main(argv=None):
     for v in variants:
         per = [ev[f"{v}_s{s}_train_robot"] for s in range(args.seeds)]
         runs = [json.load(open(os.path.join(work, f"{v}_s{s}", "summary.json"))) for s in range(args.seeds)]
-        col = rp.pooled(per)
+        col = pooled(per)
         to2 = [r["trajectories_to_2x"] for r in runs]
         e = {"overrides": VARIANTS[v][0], "claim": VARIANTS[v][1],
              "sum_error_1e-2rad": col["sum_error_across_seeds"], "ee_error_cm": col["ee_error_across_seeds"],
@@ -180,7 +184,7 @@ def main(argv=None):
              "fraction_at_bound": col["smoothness"].get("fraction_at_bound"), "aborts": col["aborts_per_100"],
              "wallclock_s": [r["wallclock_s"] for r in runs]}
         if base_real is not None:
-            real = rp.pooled([ev[f"{v}_s{s}_real"] for s in range(args.seeds)])
+            real = pooled([ev[f"{v}_s{s}_real"] for s in range(args.seeds)])
             e["real_robot_zero_shot"] = {"sum_error_1e-2rad": real["sum_error_across_seeds"],
                                          "ee_error_cm": real["ee_error_across_seeds"],
                                          "improvement_x": base_real / real["sum_error_1e-2rad"],
@@ -221,7 +225,8 @@ def main(argv=None):
         ax[0].legend(fontsize=7)
         colors = plt.cm.tab20(np.linspace(0, 1, max(len(names), 2)))
         for k, v in enumerate(names):
-            c = rp._curves([os.path.join(work, f"{v}_s{s}") for s in range(args.seeds)], "sum_error_1e-2rad")
+            c = run_log.moving_mean_curves([os.path.join(work, f"{v}_s{s}") for s in range(args.seeds)],
+                                           "sum_error_1e-2rad")
             if c is not None:
                 ax[1].plot(c[0], c[1], label=v, lw=1.6 if v == "default" else 1, color="k" if v == "default" else colors[k],
                            ls="-" if k % 2 == 0 else "--")

@@ -12,86 +12,15 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 
-from srcp_jax import controller as ctl  # noqa: E402
-from srcp_jax import evaluation as ev  # noqa: E402
-from srcp_jax import provenance  # noqa: E402
-from srcp_jax import real_robot as rr  # noqa: E402
-from srcp_jax import trajectories as tr  # noqa: E402
-
-from srcp_jax.cli import HelpFormatter, non_negative_float, positive_int  # noqa: E402
-
-
-
-def load_set(spec: str, n, cache_dir: str):
-    if spec in ("train", "validation", "test"):
-        return tr.standard_set(spec, n=n, cache_dir=cache_dir)
-    if not os.path.exists(spec):
-        raise SystemExit(f"error: trajectory set {spec!r} is neither train/validation/test nor an existing .npz file")
-    try:
-        return tr.load(spec)
-    except (ValueError, OSError) as e:
-        raise SystemExit(f"error: cannot load trajectory set {spec}: {e}") from None
-
-
-def _load_step(step: Path, seed_index: int):
-    """(agent, mdp_cfg) of one checkpoint step: an online-loop step (`ep_*`, state.json) or a
-    pretraining step (`step_*`, meta.json); CheckpointError if it is damaged."""
-    from srcp_jax.training import checkpoint as ck
-    from srcp_jax.training import online
-
-    if step.name.startswith("ep_") or (step / "state.json").is_file():
-        with ck.step_as_directory(step) as d:
-            st = online.load_checkpoint(d)
-        return st.agent, st.mdp_cfg
-    r = ck.restore(step)
-    if not 0 <= seed_index < r.meta["num_seeds"]:
-        raise IndexError(f"--policy-seed-index {seed_index}: checkpoint {r.path} has {r.meta['num_seeds']} seed(s)")
-    return r.agent_for_seed(seed_index), r.mdp_cfg
-
-
-def load_policy(path: str, seed_index: int = 0):
-    """(agent, mdp_cfg, step) of a policy checkpoint: a checkpoint directory (its `latest` step,
-    or, if that one is damaged, the newest intact older step: both the online loop and
-    pretraining keep more than one), an online run directory (its ckpt/), or one step directory.
-    Prints the step used and any damaged one skipped; SystemExit with a one-line error if none
-    loads."""
-    from srcp_jax.training import checkpoint as ck
-
-    p = Path(path)
-    one_line = lambda x: " ".join(str(x).split())  # noqa: E731
-    if not p.exists():
-        raise SystemExit(f"evaluate.py: error: --policy {path} does not exist")
-    if not (p / "latest").is_file() and (p / "ckpt").is_dir():
-        p = p / "ckpt"  # an online run directory
-    skipped = []
-    try:
-        if (p / "meta.json").is_file() or (p / "state.json").is_file():  # one step, as asked
-            (agent, mdp_cfg), step = _load_step(p, seed_index), p
-        else:
-            got = ck.load_newest_intact(p, lambda s: _load_step(s, seed_index))
-            (agent, mdp_cfg), step, skipped = got.value, got.step, got.skipped
-    except (ck.CheckpointError, OSError, ValueError, IndexError, KeyError) as e:
-        raise SystemExit(f"evaluate.py: error: cannot load policy checkpoint {path}: {one_line(e)}") from None
-    for s, why in skipped:
-        print(f"--policy: checkpoint {s} is damaged ({one_line(why)}); skipped", flush=True)
-    print(f"--policy: using checkpoint {step}{' (the previous intact one)' if skipped else ''}", flush=True)
-    return agent, mdp_cfg, step
-
-
-def load_corrector(path: str, seed_index: int, inference: str = "mode"):
-    """A factory of per-episode ReferenceCorrectors (policy mode) from a pretraining or online
-    checkpoint (see `load_policy`). The corrector runs the MDP config stored WITH the checkpoint
-    (state scaling, a_max, filter), so a policy never runs with another scaling than it learned with."""
-    from srcp_jax import policy as policy_lib
-
-    agent, mdp_cfg, step = load_policy(path, seed_index)
-    factory = lambda: policy_lib.ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=inference)  # noqa: E731
-    factory.step = str(step)
-    return factory
+from srcp_jax import controller as ctl
+from srcp_jax import evaluation as ev
+from srcp_jax import provenance
+from srcp_jax import real_robot as rr
+from srcp_jax import trajectories as tr
+from srcp_jax.cli import HelpFormatter, non_negative_float, positive_int
 
 
 def plot_fig3(log: ev.EpisodeLog, path: str, joint: int = 0, label: str = "baseline") -> None:
@@ -146,9 +75,20 @@ def main(argv=None):
 
     corrector_factory, label = None, args.controller
     if args.policy:
-        corrector_factory = load_corrector(args.policy, args.policy_seed_index, args.inference)
+        from srcp_jax import policy as policy_lib  # the agent's modules only with --policy
+
+        try:
+            corrector_factory = policy_lib.load_corrector(args.policy, args.policy_seed_index, args.inference,
+                                                          say=lambda m: print(f"--policy: {m}", flush=True))
+        except FileNotFoundError as e:
+            raise SystemExit(f"evaluate.py: error: --policy {e}") from None
+        except ValueError as e:
+            raise SystemExit(f"evaluate.py: error: {e}") from None
         label = args.controller + "+SRCP" + ("" if args.inference == "mode" else "_mean")
-    trajs = load_set(args.trajectories, args.n, args.cache_dir)
+    try:
+        trajs = tr.resolve_set(args.trajectories, args.n, args.cache_dir)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     n = trajs.q.shape[0] if args.n is None else min(args.n, trajs.q.shape[0])
     if not 0 <= args.plot_index < n:
         ap.error(f"--plot-index {args.plot_index} outside 0..{n - 1}")

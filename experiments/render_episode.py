@@ -20,13 +20,14 @@ import time
 
 import numpy as np
 
-from evaluate import load_corrector, load_set, non_negative_float, positive_int
-
 from srcp_jax import controller as ctl
 from srcp_jax import evaluation as ev
+from srcp_jax import policy as policy_lib
 from srcp_jax import provenance
 from srcp_jax import real_robot as rr
 from srcp_jax import render
+from srcp_jax import trajectories as tr
+from srcp_jax.cli import non_negative_float, positive_int
 
 
 def main(argv=None):
@@ -54,7 +55,10 @@ def main(argv=None):
     if not np.isfinite(fps) or fps <= 0:
         ap.error(f"--fps must be positive, got {fps}")
 
-    trajs = load_set(args.trajectories, None, args.cache_dir)  # the whole set: index i is evaluate.py's i
+    try:
+        trajs = tr.resolve_set(args.trajectories, None, args.cache_dir)  # the whole set: index i is evaluate.py's i
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     if not 0 <= args.index < trajs.q.shape[0]:
         ap.error(f"--index {args.index} outside 0..{trajs.q.shape[0] - 1}")
     L = int(trajs.lengths[args.index])
@@ -62,7 +66,13 @@ def main(argv=None):
     cfg = ctl.ControllerConfig(kind=args.controller)
     runs = {args.controller: None}
     if args.policy:
-        runs[f"{args.controller}+SRCP"] = load_corrector(args.policy, args.policy_seed_index)
+        try:
+            runs[f"{args.controller}+SRCP"] = policy_lib.load_corrector(
+                args.policy, args.policy_seed_index, say=lambda m: print(f"--policy: {m}", flush=True))
+        except FileNotFoundError as e:
+            raise SystemExit(f"render_episode.py: error: --policy {e}") from None
+        except ValueError as e:
+            raise SystemExit(f"render_episode.py: error: {e}") from None
 
     t0 = time.time()
     logs, errors = {}, {}

@@ -38,8 +38,6 @@ import concurrent.futures as cf
 import json
 import multiprocessing as mp
 import os
-import subprocess
-import sys
 import threading
 import time
 
@@ -50,6 +48,7 @@ import numpy as np  # noqa: E402
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 from srcp_jax import cli  # noqa: E402
 from srcp_jax import provenance  # noqa: E402
+from srcp_jax.eval_jobs import evaluate_spec, method_summary, pooled  # noqa: E402
 
 # The best shipped policy (models/, experiments/ship_policy.py): the quick preset's 'shipped' and
 # 'shipped_ft' methods start from it.
@@ -75,67 +74,10 @@ MEAN_LABEL = " (Beta mean; beyond the paper)"  # suffix of the --mean-inference 
 
 
 def _run(cmd, log_path, desc, env=None):
-    """Run one pipeline step as a subprocess (output to log_path); raise with the log's tail on
-    failure. env: extra environment variables (e.g. SRCP_GIT_COMMIT)."""
-    t0 = time.perf_counter()
-    with open(log_path, "w") as fh:
-        rc = subprocess.run([sys.executable] + cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONPATH=ROOT, **(env or {}))).returncode
-    if rc != 0:
-        with open(log_path) as fh:
-            tail = fh.read()[-3000:]
-        raise RuntimeError(f"{desc} failed (exit {rc}); log {log_path}:\n{tail}")
-    return time.perf_counter() - t0
+    """One pipeline step as a subprocess from the repository root (`run_log.run_logged`)."""
+    from srcp_jax.training import run_log  # noqa: PLC0415 (the training package only when a step runs)
 
-
-def episodes_done(run_dir) -> int:
-    """Training episodes an online run has finished (rows of its metrics.csv, one per episode)."""
-    from srcp_jax.training.run_log import read_metrics  # noqa: PLC0415
-
-    try:
-        return len(read_metrics(run_dir))
-    except (OSError, ValueError, KeyError):  # a row being written right now
-        return 0
-
-
-class RunProgress:
-    """Live progress of the online runs a stage has in flight: every `every` seconds one line per
-    running run, e.g. 'random_s0: episode 37/400 (95 s; log runs/.../online_random_s0.log)', read
-    from the run's metrics.csv. `say` prints a line; every <= 0 switches the lines off."""
-
-    def __init__(self, say, every: float = 30.0):
-        self.say, self.every = say, float(every)
-        self.active: dict = {}
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = None
-
-    def lines(self) -> list[str]:
-        with self._lock:
-            active = sorted(self.active.items())
-        return [f"{name}: episode {episodes_done(rd)}/{total} ({time.perf_counter() - t0:.0f} s; log {log})"
-                for name, (rd, total, log, t0) in active]
-
-    def _loop(self):
-        while not self._stop.wait(self.every):
-            for line in self.lines():
-                self.say(line)
-
-    def run(self, name, run_dir, total, cmd, log_path, desc, env=None) -> float:
-        """`_run(cmd, log_path, desc, env)`, reporting `run_dir`'s episodes while it runs."""
-        with self._lock:
-            self.active[name] = (run_dir, total, log_path, time.perf_counter())
-            if self._thread is None and self.every > 0:
-                self._thread = threading.Thread(target=self._loop, name="reproduce-progress", daemon=True)
-                self._thread.start()
-        try:
-            return _run(cmd, log_path, desc, env)
-        finally:
-            with self._lock:
-                self.active.pop(name, None)
-
-    def close(self):
-        self._stop.set()
+    return run_log.run_logged(cmd, log_path, desc, ROOT, env)
 
 
 class Ledger:
@@ -182,150 +124,8 @@ class Ledger:
 
 
 # ------------------------------------------------------------------------------------------------
-# Evaluation workers (separate processes: spawn, so each has its own JAX runtime)
-# ------------------------------------------------------------------------------------------------
-
-
-def eval_worker(spec: dict) -> dict:
-    """Evaluate one controller (baseline kind or policy checkpoint) on the test set at one payload."""
-    import jax
-
-    from srcp_jax import controller as ctl
-    from srcp_jax import evaluation as ev
-    from srcp_jax import mdp
-    from srcp_jax import policy as policy_lib
-    from srcp_jax import trajectories as trj
-    from srcp_jax.real_robot import RealRobot
-    from srcp_jax.training import online
-
-    test = trj.standard_set("test", cache_dir=spec["cache_dir"])  # the 100-trajectory test set; first n used
-    if spec.get("learned_model"):  # the learned coarse simulator as the robot (ablations in simulation)
-        from srcp_jax import coarse_sim as cs
-
-        robot = online.LearnedRobot(cs.load(spec["learned_model"]))
-    else:
-        robot = RealRobot(hidden_seed=spec["hidden_seed"], payload_kg=spec["payload"],
-                          controller=ctl.ControllerConfig(kind=spec.get("controller", "id")))
-    ee = ev.EEKinematics()
-    step_fn = corrector = None
-    if spec.get("pi"):
-        from srcp_jax import pi_law
-
-        corrector = pi_law.PICorrector(spec["pi"]["kp"], spec["pi"]["ki"], mdp.MDPConfig())
-    if spec.get("policy"):
-        agent, mdp_cfg = policy_lib.load_agent_any(spec["policy"])
-        step_fn = policy_lib.make_policy_step(agent.cfg, mdp_cfg, spec.get("inference", "mode"))
-        am = np.asarray(mdp.a_max(mdp_cfg))
-    per, sm, lat, keep = [], [], [], {}
-    t0 = time.perf_counter()
-    for i in range(min(spec["n"], len(test.lengths))):
-        L = int(test.lengths[i])
-        q, qd = test.q[i, :L], test.qd[i, :L]
-        if step_fn is None:
-            log = ev.run_reference(robot, q, qd, corrector)
-            s = ev.smoothness(log)
-        else:
-            res = online.run_episode(robot, step_fn, mdp_cfg, agent.actor_params, q, qd, jax.random.PRNGKey(0))
-            log = res.log
-            s = ev.smoothness(log, u=res.u, a_applied=res.a_applied, a_max=am, clipped=res.clipped)
-            lat.extend((res.latencies_s[1:] * 1e3).tolist())
-        e = ev.episode_errors(log, ee)
-        per.append(e)
-        sm.append(s)
-        if i == spec.get("plot_index", 0):
-            keep = {"q_ref": log.q_ref.tolist(), "q_obs": log.q_obs.tolist(), "q_cmd": log.q_cmd.tolist(),
-                    "ee_ref": ee(log.q_ref).tolist(), "ee_obs": ee(log.q_obs[: log.n_reached]).tolist()}
-    summ = ev.summarize(per)
-    summ["smoothness"] = {k: float(np.nanmean([x.get(k, np.nan) for x in sm])) for k in sm[0]}
-    summ["per_trajectory_sum_error_1e-2rad"] = [float(np.sum(p["joint_err"]) * 100) for p in per]
-    summ["per_trajectory_ee_error_cm"] = [float(p["ee_err"] * 100) for p in per]
-    summ["per_trajectory_joint_error_1e-2rad"] = [(np.asarray(p["joint_err"]) * 100).tolist() for p in per]
-    if lat:
-        summ["inference_latency_ms"] = {"mean": float(np.mean(lat)), "sd": float(np.std(lat)),
-                                        "p99": float(np.percentile(lat, 99))}
-    summ["plot_log"] = keep
-    summ["wallclock_s"] = time.perf_counter() - t0
-    summ["spec"] = spec
-    return summ
-
-
-# ------------------------------------------------------------------------------------------------
-# Statistics
-# ------------------------------------------------------------------------------------------------
-
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-
-
-def across_seeds(values) -> dict:
-    """Mean of per-seed values with a t-based 95% CI half-width (None for one seed)."""
-    v = np.asarray(values, np.float64)
-    n = v.size
-    mean = float(v.mean())
-    if n < 2:
-        return {"mean": mean, "ci95": None, "n_seeds": n}
-    half = T975.get(n - 1, 1.96) * float(v.std(ddof=1)) / np.sqrt(n)
-    return {"mean": mean, "ci95": half, "n_seeds": n, "per_seed": v.tolist()}
-
-
-def pooled(entries: list[dict]) -> dict:
-    """Table I/II columns over seeds: per-joint / Σ / EE mean of per-seed means, pooled SD across
-    trajectories (all seeds' trajectories together)."""
-    je = np.concatenate([np.asarray(e["per_trajectory_joint_error_1e-2rad"]) for e in entries])
-    s = np.concatenate([np.asarray(e["per_trajectory_sum_error_1e-2rad"]) for e in entries])
-    ee = np.concatenate([np.asarray(e["per_trajectory_ee_error_cm"]) for e in entries])
-    col = {
-        "per_joint_error_1e-2rad": np.mean([e["per_joint_error_1e-2rad"] for e in entries], 0).tolist(),
-        "per_joint_error_sd_1e-2rad": je.std(0, ddof=1).tolist(),
-        "sum_error_1e-2rad": float(np.mean([e["sum_error_1e-2rad"] for e in entries])),
-        "sum_error_sd_1e-2rad": float(s.std(ddof=1)),
-        "ee_error_cm": float(np.mean([e["ee_error_cm"] for e in entries])),
-        "ee_error_sd_cm": float(np.nanstd(ee, ddof=1)),
-        "sum_error_across_seeds": across_seeds([e["sum_error_1e-2rad"] for e in entries]),
-        "ee_error_across_seeds": across_seeds([e["ee_error_cm"] for e in entries]),
-        "aborts_per_100": 100.0 * sum(e["aborts"] for e in entries) / sum(e["n_trajectories"] for e in entries),
-        "smoothness": {k: float(np.mean([e["smoothness"][k] for e in entries])) for k in entries[0]["smoothness"]},
-    }
-    if all("per_joint_vel_error" in e for e in entries):
-        col["vel_error_sum_rad_s"] = float(np.mean([np.sum(e["per_joint_vel_error"]) for e in entries]))
-    if all("inference_latency_ms" in e for e in entries):
-        col["inference_latency_ms_mean"] = float(np.mean([e["inference_latency_ms"]["mean"] for e in entries]))
-    return col
-
-
-def method_summary(col: dict, base_sum: float, base_ee: float) -> dict:
-    """summary.json's numbers of one method's pooled column against the baseline's Σ / EE error."""
-    return {"sum_error_1e-2rad": col["sum_error_across_seeds"], "ee_error_cm": col["ee_error_across_seeds"],
-            "improvement_x": base_sum / col["sum_error_1e-2rad"], "ee_improvement_x": base_ee / col["ee_error_cm"],
-            "vel_error_sum_rad_s": col.get("vel_error_sum_rad_s"), "aborts_per_100": col["aborts_per_100"],
-            "smoothness": col["smoothness"]}
-
-
-# ------------------------------------------------------------------------------------------------
 # Figures
 # ------------------------------------------------------------------------------------------------
-
-
-def _curves(run_dirs: list[str], key: str, window: int = 10):
-    """(x, mean, ci) of a per-episode metric over seeds (moving mean over `window` episodes)."""
-    from srcp_jax.training.run_log import read_metrics  # noqa: PLC0415
-
-    series = []
-    for d in run_dirs:
-        rows = read_metrics(d)
-        x = np.asarray([float(r[key]) for r in rows])
-        if x.size == 0:
-            continue
-        c = np.cumsum(np.insert(x, 0, 0.0))
-        k = np.arange(1, x.size + 1)
-        lo = np.maximum(0, k - window)
-        series.append((c[k] - c[lo]) / (k - lo))
-    if not series:
-        return None
-    n = min(s.size for s in series)
-    a = np.stack([s[:n] for s in series])
-    mean = a.mean(0)
-    ci = (T975.get(a.shape[0] - 1, 1.96) * a.std(0, ddof=1) / np.sqrt(a.shape[0])) if a.shape[0] > 1 else np.zeros(n)
-    return np.arange(1, n + 1), mean, ci
 
 
 # One colour per controller in every panel of Fig. 3 and Fig. 4 (matplotlib's tab10 hues, each used
@@ -358,6 +158,8 @@ def figure_fig4(runs: dict, ii_runs: list, baseline: dict, window: int = SMOOTH_
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from srcp_jax.training.run_log import moving_mean_curves  # noqa: PLC0415
+
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
     panels = [("reward_mean", "reward (learned sim)", "mean reward per step (unitless)",
                ii_runs and {II_LABEL: ii_runs}),
@@ -367,7 +169,7 @@ def figure_fig4(runs: dict, ii_runs: list, baseline: dict, window: int = SMOOTH_
     data, assigned = {}, {}
     for ax, (key, title, ylabel, groups) in zip(axes, panels):
         for name, dirs in (groups or {}).items():
-            c = _curves(dirs, key, window)
+            c = moving_mean_curves(dirs, key, window)
             if c is None:
                 continue
             x, m, ci = c
@@ -454,15 +256,12 @@ def plot_fig3(out, logs: dict, name="fig3_tracking.png"):
 # ------------------------------------------------------------------------------------------------
 
 
-HelpFormatter = cli.HelpFormatter  # re-exported: other scripts refer to it
-
-
 def _preset_default(key: str) -> str:
     return "default: the preset's, " + ", ".join(f"{name} {p[key]}" for name, p in PRESETS.items())
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=cli.HelpFormatter)
     ap.add_argument("--preset", choices=tuple(PRESETS), default="quick", help="quick: ~15 min on 2 CPU cores; "
                     "full: the paper's protocol")
     ap.add_argument("--out", default=None,
@@ -613,7 +412,9 @@ def main(argv=None):
         stage(f"reusing {what}")
 
     stage(f"results to {out}, runs to {work} (steps finished there by an earlier invocation are reused)")
-    progress = RunProgress(stage, args.progress_every)
+    from srcp_jax.training import run_log  # noqa: PLC0415
+
+    progress = run_log.RunProgress(stage, args.progress_every, root=ROOT)
 
     def _run_summary(rd):
         try:
@@ -758,7 +559,7 @@ def main(argv=None):
              f"{os.path.join(out, 'eval')}: {', '.join(reused_evals)}" if reused_evals else ""))
     t_eval = time.perf_counter()
     with cf.ProcessPoolExecutor(max_workers=cfg["jobs"], mp_context=mp.get_context("spawn")) as pool:
-        futs = {pool.submit(eval_worker, sp): sp for sp in todo}
+        futs = {pool.submit(evaluate_spec, sp): sp for sp in todo}
         for k, f in enumerate(cf.as_completed(futs), 1):
             sp, res = futs[f], f.result()
             provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)

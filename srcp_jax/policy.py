@@ -13,19 +13,24 @@ Driver use:
     corr.begin(q_ref, qd_ref)                                      # one reference trajectory
     q_f, qd_f = corr.act(q_encoder, qd_encoder)                    # every 50 ms
     # or: log = evaluation.run_reference(robot, q_ref, qd_ref, corrector=corr)
+
+For evaluation, `load_policy` / `load_corrector` take a checkpoint directory, an online run
+directory or one step, and fall back to the newest intact step when the latest one is damaged.
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from typing import Optional
+from pathlib import Path
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from srcp_jax import mdp
+from srcp_jax.agent_io import CheckpointError, read_online
 from srcp_jax.agent_io import load_agent_any  # noqa: F401  (either checkpoint kind, no training import)
 from srcp_jax.agents import sac
 
@@ -163,3 +168,67 @@ class ReferenceCorrector:
             return None
         return {"mean_ms": float(lat.mean()), "sd_ms": float(lat.std()), "p99_ms": float(np.percentile(lat, 99)),
                 "max_ms": float(lat.max()), "n": int(lat.size)}
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading a policy for evaluation (the checkpoint helpers are imported when called, so importing
+# this module stays free of the training package)
+# ------------------------------------------------------------------------------------------------
+
+
+def _one_line(x) -> str:
+    return " ".join(str(x).split())
+
+
+def _load_step(step: Path, seed_index: int):
+    """(agent, mdp_cfg) of one checkpoint step: an online-loop step (`ep_*`, state.json) or a
+    pretraining step (`step_*`, meta.json); CheckpointError if it is damaged."""
+    from srcp_jax.training import checkpoint as ck  # noqa: PLC0415
+
+    if step.name.startswith("ep_") or (step / "state.json").is_file():
+        with ck.step_as_directory(step) as d:
+            f = read_online(d)  # agent_io's reader: training.online imports this module
+        return f.agent, f.mdp_cfg
+    r = ck.restore(step)
+    if not 0 <= seed_index < r.meta["num_seeds"]:
+        raise IndexError(f"--policy-seed-index {seed_index}: checkpoint {r.path} has {r.meta['num_seeds']} seed(s)")
+    return r.agent_for_seed(seed_index), r.mdp_cfg
+
+
+def load_policy(path, seed_index: int = 0, say: Callable[[str], None] = print):
+    """(agent, mdp_cfg, step) of a policy checkpoint: a checkpoint directory (its `latest` step,
+    or, if that one is damaged, the newest intact older step: both the online loop and
+    pretraining keep more than one), an online run directory (its ckpt/), or one step directory.
+    `say` gets a line for the step used and for each damaged one skipped. FileNotFoundError if
+    `path` does not exist; ValueError with a one-line message if no step loads."""
+    from srcp_jax.training import checkpoint as ck  # noqa: PLC0415
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    if not (p / "latest").is_file() and (p / "ckpt").is_dir():
+        p = p / "ckpt"  # an online run directory
+    skipped = []
+    try:
+        if (p / "meta.json").is_file() or (p / "state.json").is_file():  # one step, as asked
+            (agent, mdp_cfg), step = _load_step(p, seed_index), p
+        else:
+            got = ck.load_newest_intact(p, lambda s: _load_step(s, seed_index))
+            (agent, mdp_cfg), step, skipped = got.value, got.step, got.skipped
+    except (CheckpointError, OSError, ValueError, IndexError, KeyError) as e:
+        raise ValueError(f"cannot load policy checkpoint {path}: {_one_line(e)}") from None
+    for s, why in skipped:
+        say(f"checkpoint {s} is damaged ({_one_line(why)}); skipped")
+    say(f"using checkpoint {step}{' (the previous intact one)' if skipped else ''}")
+    return agent, mdp_cfg, step
+
+
+def load_corrector(path, seed_index: int = 0, inference: str = "mode", say: Callable[[str], None] = print):
+    """A factory of per-episode ReferenceCorrectors (policy mode, or `inference`) from a
+    pretraining or online checkpoint (see `load_policy`; `.step` names the step used). The
+    corrector runs the MDP config stored WITH the checkpoint (state scaling, a_max, filter), so a
+    policy never runs with another scaling than it learned with."""
+    agent, mdp_cfg, step = load_policy(path, seed_index, say)
+    factory = lambda: ReferenceCorrector(agent.actor_params, agent.cfg, mdp_cfg, deterministic=inference)  # noqa: E731
+    factory.step = str(step)
+    return factory

@@ -926,6 +926,20 @@ def standard_set(
     return ts
 
 
+def resolve_set(spec: str, n: Optional[int], cache_dir: Optional[PathLike]) -> TrajectorySet:
+    """The trajectory set a command line names: a standard set ('train', 'validation', 'test';
+    its first n, cached in cache_dir) or a saved .npz file (all of it). ValueError with a one-line
+    message if it is neither or cannot be read."""
+    if spec in ("train", "validation", "test"):
+        return standard_set(spec, n=n, cache_dir=cache_dir)
+    if not os.path.exists(spec):
+        raise ValueError(f"trajectory set {spec!r} is neither train/validation/test nor an existing .npz file")
+    try:
+        return load(spec)
+    except (ValueError, OSError) as e:
+        raise ValueError(f"cannot load trajectory set {spec}: {' '.join(str(e).split())}") from None
+
+
 def _collision_available() -> bool:
     try:
         from srcp_jax.model import make_collision_checker  # noqa: F401, PLC0415

@@ -189,16 +189,18 @@ def test_resume_with_no_intact_checkpoint_is_one_line(online_cli, tmp_path, caps
 
 
 def test_evaluate_policy_falls_back_to_the_previous_intact_checkpoint(evaluate_cli, tmp_path, capsys):
+    from srcp_jax import policy as policy_lib
+
     run = tmp_path / "run"
     _run_dir_with_damaged_latest(run)
-    agent, mdp_cfg, step = evaluate_cli["load_policy"](str(run / "ckpt"))
+    agent, mdp_cfg, step = policy_lib.load_policy(str(run / "ckpt"))
     out = capsys.readouterr().out
     assert step == run / "ckpt" / "ep_000001" and "ep_000002 is damaged" in out
     assert f"using checkpoint {step} (the previous intact one)" in out
     ref = _online_state(1).agent
     for a, b in zip(jax.tree.leaves(agent.actor_params), jax.tree.leaves(ref.actor_params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert evaluate_cli["load_policy"](str(run))[2] == step  # an online run directory works too
+    assert policy_lib.load_policy(str(run))[2] == step  # an online run directory works too
     assert (run / "ckpt" / "latest").read_text().strip() == "ep_000002"  # evaluation changes nothing
     capsys.readouterr()
     code, out, err, msg = run_main(evaluate_cli["main"], ["--policy", str(tmp_path / "nope"), "--trajectories",
@@ -285,15 +287,17 @@ def test_fig4_has_y_labels_with_units_and_states_its_smoothing(rp, tmp_path):
     plt.close(fig)
 
 
-def test_run_progress_prints_episode_counts_while_a_run_trains(rp, tmp_path):
+def test_run_progress_prints_episode_counts_while_a_run_trains(tmp_path):
     """A stand-in run (a subprocess writing 3 of its 5 metrics rows, then working on) is reported
     as 'name: episode 3/5' by the progress thread."""
+    from srcp_jax.training.run_log import RunProgress
+
     run = tmp_path / "run"
     run.mkdir()
     body = ("import time, pathlib; p = pathlib.Path(%r); "
             "p.write_text('episode,x\\n0,1\\n1,1\\n2,1\\n'); time.sleep(3)") % str(run / "metrics.csv")
     said = []
-    prog = rp["RunProgress"](said.append, every=0.5)
+    prog = RunProgress(said.append, every=0.5)
     wall = prog.run("random_s0", str(run), 5, ["-c", body], str(tmp_path / "log"), "stand-in")
     prog.close()
     assert wall >= 3.0

@@ -1,30 +1,28 @@
-"""experiments/reproduce_paper.py: statistics by hand, and the whole pipeline on tiny settings
-(online runs, informed init on the committed coarse simulator, test-set evaluation, tables,
-figures, summary), then the notebooks executed on its output."""
+"""experiments/reproduce_paper.py: its statistics (srcp_jax.eval_jobs) by hand, and the whole
+pipeline on tiny settings (online runs, informed init on the committed coarse simulator, test-set
+evaluation, tables, figures, summary), then the notebooks executed on its output."""
 
 from __future__ import annotations
 
 import json
 import os
-import runpy
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from srcp_jax import eval_jobs
+
 ROOT = Path(__file__).resolve().parents[1]
-# the script's functions, run from its file (scripts are entry points, not modules)
-rp = types.SimpleNamespace(**runpy.run_path(str(ROOT / "experiments" / "reproduce_paper.py")))
 
 
 def test_across_seeds_t_interval_by_hand():
-    r = rp.across_seeds([1.0, 2.0, 3.0])
+    r = eval_jobs.across_seeds([1.0, 2.0, 3.0])
     assert r["mean"] == pytest.approx(2.0)
     assert r["ci95"] == pytest.approx(4.303 * 1.0 / np.sqrt(3.0), rel=1e-6)  # t_{0.975, 2} sd / sqrt(n)
-    assert rp.across_seeds([5.0])["ci95"] is None
+    assert eval_jobs.across_seeds([5.0])["ci95"] is None
 
 
 def test_pooled_columns_by_hand():
@@ -37,7 +35,7 @@ def test_pooled_columns_by_hand():
 
     a = entry([[1] * 7, [3] * 7], [1.0, 3.0])  # trajectory Σ 7, 21: seed mean 14
     b = entry([[2] * 7, [4] * 7], [2.0, 4.0])  # trajectory Σ 14, 28: seed mean 21
-    c = rp.pooled([a, b])
+    c = eval_jobs.pooled([a, b])
     assert c["sum_error_1e-2rad"] == pytest.approx(17.5)
     assert c["sum_error_sd_1e-2rad"] == pytest.approx(np.std([7, 21, 14, 28], ddof=1))  # pooled over 4 trajectories
     assert c["ee_error_cm"] == pytest.approx(2.5) and c["aborts_per_100"] == pytest.approx(50.0)

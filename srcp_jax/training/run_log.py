@@ -1,12 +1,23 @@
 """Reading a run directory's per-episode logs (metrics.csv, evals.jsonl), as written by the online
-loop's CLI. A resumed run may have re-run an episode whose row was written before the kill: the
-last row of each episode wins."""
+loop's CLI, and what the results pipelines build on them: learning curves over seeds
+(`moving_mean_curves`) and live episode counts of runs in flight (`RunProgress`, which starts each
+run as a subprocess with `run_logged`). A resumed run may have re-run an episode whose row was
+written before the kill: the last row of each episode wins.
+"""
 
 from __future__ import annotations
 
 import csv
 import json
 import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from srcp_jax.stats import T975
 
 
 def _last_per_episode(rows) -> list[dict]:
@@ -32,3 +43,90 @@ def read_evals(run_dir) -> list[dict]:
         return []
     with open(path) as fh:
         return _last_per_episode(json.loads(line) for line in fh if line.strip())
+
+
+def episodes_done(run_dir) -> int:
+    """Training episodes an online run has finished (rows of its metrics.csv, one per episode)."""
+    try:
+        return len(read_metrics(run_dir))
+    except (OSError, ValueError, KeyError):  # a row being written right now
+        return 0
+
+
+def moving_mean_curves(run_dirs: list[str], key: str, window: int = 10):
+    """(x, mean, ci) of a per-episode metric over seeds (moving mean over `window` episodes)."""
+    series = []
+    for d in run_dirs:
+        rows = read_metrics(d)
+        x = np.asarray([float(r[key]) for r in rows])
+        if x.size == 0:
+            continue
+        c = np.cumsum(np.insert(x, 0, 0.0))
+        k = np.arange(1, x.size + 1)
+        lo = np.maximum(0, k - window)
+        series.append((c[k] - c[lo]) / (k - lo))
+    if not series:
+        return None
+    n = min(s.size for s in series)
+    a = np.stack([s[:n] for s in series])
+    mean = a.mean(0)
+    ci = (T975.get(a.shape[0] - 1, 1.96) * a.std(0, ddof=1) / np.sqrt(a.shape[0])) if a.shape[0] > 1 else np.zeros(n)
+    return np.arange(1, n + 1), mean, ci
+
+
+def run_logged(cmd, log_path, desc, root=None, env=None) -> float:
+    """Run `python <cmd...>` as a subprocess (output to log_path) and return its wall time; raise
+    RuntimeError with the log's tail on failure. root: its working directory and PYTHONPATH (the
+    repository, for experiments/*.py; None: the current directory, PYTHONPATH as it is); env:
+    extra environment variables (e.g. SRCP_GIT_COMMIT)."""
+    t0 = time.perf_counter()
+    base = dict(os.environ) if root is None else dict(os.environ, PYTHONPATH=root)
+    with open(log_path, "w") as fh:
+        rc = subprocess.run([sys.executable] + list(cmd), cwd=root, stdout=fh, stderr=subprocess.STDOUT,
+                            env=dict(base, **(env or {}))).returncode
+    if rc != 0:
+        with open(log_path) as fh:
+            tail = fh.read()[-3000:]
+        raise RuntimeError(f"{desc} failed (exit {rc}); log {log_path}:\n{tail}")
+    return time.perf_counter() - t0
+
+
+class RunProgress:
+    """Live progress of the online runs a stage has in flight: every `every` seconds one line per
+    running run, e.g. 'random_s0: episode 37/400 (95 s; log runs/.../online_random_s0.log)', read
+    from the run's metrics.csv. `say` prints a line; every <= 0 switches the lines off. root: the
+    runs' working directory and PYTHONPATH (see `run_logged`)."""
+
+    def __init__(self, say, every: float = 30.0, root=None):
+        self.say, self.every, self.root = say, float(every), root
+        self.active: dict = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = None
+
+    def lines(self) -> list[str]:
+        with self._lock:
+            active = sorted(self.active.items())
+        return [f"{name}: episode {episodes_done(rd)}/{total} ({time.perf_counter() - t0:.0f} s; log {log})"
+                for name, (rd, total, log, t0) in active]
+
+    def _loop(self):
+        while not self._stop.wait(self.every):
+            for line in self.lines():
+                self.say(line)
+
+    def run(self, name, run_dir, total, cmd, log_path, desc, env=None) -> float:
+        """`run_logged(cmd, log_path, desc, root, env)`, reporting `run_dir`'s episodes while it runs."""
+        with self._lock:
+            self.active[name] = (run_dir, total, log_path, time.perf_counter())
+            if self._thread is None and self.every > 0:
+                self._thread = threading.Thread(target=self._loop, name="run-progress", daemon=True)
+                self._thread.start()
+        try:
+            return run_logged(cmd, log_path, desc, self.root, env)
+        finally:
+            with self._lock:
+                self.active.pop(name, None)
+
+    def close(self):
+        self._stop.set()
