@@ -341,7 +341,7 @@ def test_quick_preset_writes_an_untracked_folder_and_a_rerun_reuses_with_origina
     assert r1.returncode == 0, r1.stdout[-3000:] + r1.stderr[-3000:]
     out = work / "results"  # the default --out: inside the (git-ignored) runs folder
     s1 = json.loads((out / "summary.json").read_text())
-    assert "evaluating 8 of 8 controller/payload combinations" in r1.stdout and "reusing" not in r1.stdout
+    assert "evaluating 12 of 12 controller/payload combinations" in r1.stdout and "reusing" not in r1.stdout
     assert "random_s0: episode " in r1.stdout  # live progress of the fine-tuning run
     assert s1["reused"] == [] and s1["timings_s"]["online_random_s0_s"] > 0
     run_summary = json.loads((work / "runs" / "random_s0" / "summary.json").read_text())
@@ -351,7 +351,7 @@ def test_quick_preset_writes_an_untracked_folder_and_a_rerun_reuses_with_origina
     r2 = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=1200)
     assert r2.returncode == 0, r2.stdout[-3000:] + r2.stderr[-3000:]
     s2 = json.loads((out / "summary.json").read_text())
-    assert "evaluating 0 of 8 controller/payload combinations" in r2.stdout
+    assert "evaluating 0 of 12 controller/payload combinations" in r2.stdout
     assert "reusing the finished online run" in r2.stdout and "reused from earlier invocations" in r2.stdout
     assert s2["timings_s"] == s1["timings_s"]  # the original timings, not those of the reuse
     assert s2["wallclock_total_s"] == pytest.approx(s1["wallclock_total_s"])
