@@ -195,14 +195,15 @@ def _load_step(step: Path, seed_index: int):
     return r.agent_for_seed(seed_index), r.mdp_cfg
 
 
-def load_policy(path, seed_index: int = 0, say: Callable[[str], None] = print):
+def load_policy(path, seed_index: int = 0, say: Optional[Callable[[str], None]] = None):
     """(agent, mdp_cfg, step) of a policy checkpoint: a checkpoint directory (its `latest` step,
     or, if that one is damaged, the newest intact older step: both the online loop and
     pretraining keep more than one), an online run directory (its ckpt/), or one step directory.
-    `say` gets a line for the step used and for each damaged one skipped. FileNotFoundError if
+    `say` (if given) gets a line for the step used and for each damaged one skipped. FileNotFoundError if
     `path` does not exist; ValueError with a one-line message if no step loads."""
     from srcp_jax.training import checkpoint as ck  # noqa: PLC0415
 
+    say = say or (lambda _line: None)
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{path} does not exist")
@@ -223,7 +224,7 @@ def load_policy(path, seed_index: int = 0, say: Callable[[str], None] = print):
     return agent, mdp_cfg, step
 
 
-def load_corrector(path, seed_index: int = 0, inference: str = "mode", say: Callable[[str], None] = print):
+def load_corrector(path, seed_index: int = 0, inference: str = "mode", say: Optional[Callable[[str], None]] = None):
     """A factory of per-episode ReferenceCorrectors (policy mode, or `inference`) from a
     pretraining or online checkpoint (see `load_policy`; `.step` names the step used). The
     corrector runs the MDP config stored WITH the checkpoint (state scaling, a_max, filter), so a

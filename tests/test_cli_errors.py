@@ -193,8 +193,9 @@ def test_evaluate_policy_falls_back_to_the_previous_intact_checkpoint(evaluate_c
 
     run = tmp_path / "run"
     _run_dir_with_damaged_latest(run)
-    agent, mdp_cfg, step = policy_lib.load_policy(str(run / "ckpt"))
-    out = capsys.readouterr().out
+    lines = []
+    agent, mdp_cfg, step = policy_lib.load_policy(str(run / "ckpt"), say=lines.append)
+    out = "\n".join(lines)
     assert step == run / "ckpt" / "ep_000001" and "ep_000002 is damaged" in out
     assert f"using checkpoint {step} (the previous intact one)" in out
     ref = _online_state(1).agent
