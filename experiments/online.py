@@ -45,6 +45,7 @@ from srcp_jax import mdp, provenance  # noqa: E402
 from srcp_jax import trajectories as trj  # noqa: E402
 from srcp_jax.agents import sac  # noqa: E402
 from srcp_jax.real_robot import Faults, RealRobot  # noqa: E402
+from srcp_jax.robots import RandomPayloadRobot  # noqa: E402
 from srcp_jax.training import checkpoint as ckpt_lib  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
@@ -133,6 +134,9 @@ def build_parser():
     ap.add_argument("--hidden-seed", type=int, default=0,
                     help="--robot real: which draw of the robot's hidden parameter mismatch")
     ap.add_argument("--payload", type=float, default=0.0, help="--robot real: payload in the hand, kg")
+    ap.add_argument("--payload-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="--robot real: a new hand payload U(LO, HI) kg before every episode, validation "
+                         "episodes included (beyond the paper, which trains at 0 kg; replaces --payload)")
     ap.add_argument("--faults", action="append", default=[], metavar="KEY=VALUE",
                     help="--robot real: set a real_robot.Faults field (fault injection), repeatable; "
                          f"fields: {', '.join(f.name for f in dataclasses.fields(Faults))}")
@@ -241,6 +245,14 @@ def _main(ap, args):
         ap.error(f"--episodes must be positive, got {args.episodes}")
     if not np.isfinite(args.payload) or args.payload < 0:
         ap.error(f"--payload must be a finite mass >= 0 kg, got {args.payload}")
+    if args.payload_range is not None:
+        lo, hi = args.payload_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
+            ap.error(f"--payload-range needs finite masses 0 <= LO <= HI kg, got {lo:g} {hi:g}")
+        if args.payload:
+            ap.error("--payload-range replaces --payload: give one of them")
+        if args.robot != "real":
+            ap.error("--payload-range is for --robot real")
     if args.init is None:
         args.init = "checkpoint" if args.init_checkpoint else "random"
     elif args.init == "random" and args.init_checkpoint:
@@ -271,10 +283,17 @@ def _main(ap, args):
 
     # the robot, the checkpoints and the trajectory sets are checked before the run directory exists
     if args.robot == "real":
-        robot = RealRobot(hidden_seed=args.hidden_seed, payload_kg=args.payload, faults=faults, seed=args.seed,
-                          noise=not args.no_robot_noise)
+        def make_real(kg, k=0):  # reset k of a random-payload run: its own noise stream
+            return RealRobot(hidden_seed=args.hidden_seed, payload_kg=kg, faults=faults,
+                             seed=args.seed if k <= 0 else int(np.random.default_rng([args.seed, k, 7]).integers(2**31)), noise=not args.no_robot_noise)
+
         robot_info = {"kind": "real", "hidden_seed": args.hidden_seed, "payload_kg": args.payload,
                       "faults": dataclasses.asdict(faults)}
+        if args.payload_range is not None:
+            robot = RandomPayloadRobot(make_real, *args.payload_range, seed=args.seed)
+            robot_info.update(payload_kg=None, payload_range_kg=list(args.payload_range))
+        else:
+            robot = make_real(args.payload)
     elif args.robot == "physics":
         from srcp_jax import physics_fit as pf
 

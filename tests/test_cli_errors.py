@@ -358,3 +358,14 @@ def test_quick_preset_writes_an_untracked_folder_and_a_rerun_reuses_with_origina
     assert s2["wallclock_total_s"] == pytest.approx(s1["wallclock_total_s"])
     assert "online_random_s0_s" in s2["reused"] and "evaluation_s" in s2["reused"]
     assert _git_status(["results", "models"]) == before  # nothing tracked was touched
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--payload-range", "1", "0"], "--payload-range needs finite masses 0 <= LO <= HI kg, got 1 0"),
+    (["--payload-range", "0", "1", "--payload", "0.5"], "--payload-range replaces --payload"),
+])
+def test_online_payload_range_errors_are_one_line_and_write_nothing(tmp_path, argv, msg):
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, str(EXP / "online.py"), *argv, "--run-dir", str(run)], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and msg in r.stderr.strip().splitlines()[-1] and not run.exists()

@@ -166,3 +166,39 @@ def test_fine_tuning_keeps_the_checkpoints_objective(monkeypatch):
     agent, _, info = online.init_agent("checkpoint", ft, 0, "ckpt", explicit={"target_entropy_concentration"})
     assert agent.cfg.target_entropy_concentration == 5.0 and agent.cfg.discount == 0.9
     assert "target_entropy_concentration" not in info["objective_from_checkpoint"]
+
+
+def test_random_payload_robot_hangs_a_new_mass_before_each_episode():
+    from srcp_jax.robots import RandomPayloadRobot
+
+    built = []
+
+    class Arm:  # records the payload it was built with
+        dt = 0.05
+
+        def __init__(self, kg):
+            self.kg = kg
+
+        def reset(self, q0):
+            return ("reset", self.kg)
+
+        def step(self, q_f, qd_f):
+            return ("step", self.kg)
+
+        def safe_stop(self):
+            pass
+
+    def make(kg, k):
+        built.append((round(kg, 6), k))
+        return Arm(kg)
+
+    r = RandomPayloadRobot(make, 0.0, 1.5, seed=3)
+    assert r.dt == 0.05 and built == [(0.0, -1)]
+    outs = [r.reset(np.zeros(7)) for _ in range(3)]
+    assert r.step(None, None) == ("step", r.payloads[-1])
+    expect = [float(np.random.default_rng([3, k]).uniform(0.0, 1.5)) for k in range(3)]
+    assert r.payloads == pytest.approx(expect) and [o[1] for o in outs] == pytest.approx(expect)
+    assert len(set(r.payloads)) == 3 and all(0.0 <= x <= 1.5 for x in r.payloads)
+    assert RandomPayloadRobot(make, 0.0, 1.5, seed=3).payloads == []  # the stream restarts per instance
+    with pytest.raises(ValueError, match="payload range"):
+        RandomPayloadRobot(make, 1.0, 0.5)

@@ -5,13 +5,16 @@ the robots behind it.
   stays: it is what the hardware would replace);
 * `PhysicsSim`: the physics-fitted simulator (`robots.physics_sim`, fitted by
   `srcp_jax.physics_fit`), and `SafeSimRobot`, any simulator behind the real robot's safety layer;
-* `LearnedRobot`: the learned coarse simulator (`robots.learned`).
+* `LearnedRobot`: the learned coarse simulator (`robots.learned`);
+* `RandomPayloadRobot`: any of them with a new random hand payload before each episode
+  (`robots.random_payload`).
 """
 
 from srcp_jax.real_robot import Faults, RealRobot
 from srcp_jax.robots.base import Reading, Robot
 from srcp_jax.robots.learned import LearnedRobot
 from srcp_jax.robots.physics_sim import PhysicsSim
+from srcp_jax.robots.random_payload import RandomPayloadRobot
 from srcp_jax.robots.safe_sim import SafeSimRobot
 
-__all__ = ["Faults", "LearnedRobot", "PhysicsSim", "Reading", "RealRobot", "Robot", "SafeSimRobot"]
+__all__ = ["Faults", "LearnedRobot", "PhysicsSim", "RandomPayloadRobot", "Reading", "RealRobot", "Robot", "SafeSimRobot"]
