@@ -98,7 +98,7 @@ def random_batches(rng, chunk, batch, cfg):
 def bench_batch(batch, impls, chunk, rounds, slow_rounds):
     state = {}
     for name in impls:
-        cfg = sac.SACConfig(**IMPLS[name], batch_size=batch)
+        cfg = sac.SACConfig(**IMPLS[name])
         agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
         batches = random_batches(batch, chunk, batch, cfg)
         t0 = time.perf_counter()

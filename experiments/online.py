@@ -19,7 +19,10 @@ payload_kg=--payload)`; the loop only sends corrected reference points and reads
 
 --override key=value sets an OnlineConfig ('online.' prefix), SACConfig ('sac.') or MDPConfig
 ('mdp.', fresh runs from random init only; a checkpoint's MDP is kept) field; without a prefix
-the first config that has the field. --faults key=value sets a real_robot.Faults field.
+the first config that has the field. The loop's minibatch, replay and start are OnlineConfig's:
+online.batch_size, online.replay_capacity, online.learning_starts (the older sac.* spellings of
+these three mean the same and are applied as online.*). --faults key=value sets a
+real_robot.Faults field.
 
 Outputs in --run-dir: metrics.csv (one row per training episode), evals.jsonl, summary.json
 (provenance, configs, final evaluation, time to 2x, real-time factor, latency, alpha),
@@ -50,7 +53,7 @@ from srcp_jax.training import checkpoint as ckpt_lib  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
 from srcp_jax.cli import apply_overrides as cli_apply_overrides  # noqa: E402
-from srcp_jax.cli import HelpFormatter  # noqa: E402
+from srcp_jax.cli import ONLINE_ALIASES, HelpFormatter  # noqa: E402
 from srcp_jax.training.run_log import read_evals, read_metrics  # noqa: E402
 
 BASELINE_JSON = "results/baseline_error_stats.json"
@@ -156,8 +159,9 @@ def build_parser():
     ap.add_argument("--train-run", type=int, default=0, help="which draw of the training set (standard_set run)")
     ap.add_argument("--cache-dir", default="data/trajectories", help="where generated trajectory sets are cached")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                    help="set a config field, repeatable: online.FIELD, sac.FIELD or mdp.FIELD (mdp.* only for "
-                         "fresh runs from random init); an unknown key lists the valid ones")
+                    help="set a config field, repeatable: online.FIELD (e.g. online.batch_size), sac.FIELD or "
+                         "mdp.FIELD (mdp.* only for fresh runs from random init); an unknown key lists the "
+                         "valid ones")
     ap.add_argument("--run-dir", required=True,
                     help="output directory: metrics.csv, evals.jsonl, summary.json, episodes/, ckpt/ "
                          "(created only once the inputs are checked)")
@@ -274,7 +278,8 @@ def _main(ap, args):
     try:
         ocfg = online.OnlineConfig(episodes=args.episodes, seed=args.seed, timing=args.timing,
                                    eval_every=args.eval_every, eval_trajectories=args.eval_trajectories)
-        cfgs, applied = cli_apply_overrides(args.override, {"online": ocfg, "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()})
+        cfgs, applied = cli_apply_overrides(args.override, {"online": ocfg, "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()},
+                                            aliases=ONLINE_ALIASES)
     except ValueError as e:
         ap.error(_one_line(e))
     ocfg, sac_cfg, mdp_cfg = cfgs["online"], cfgs["sac"], cfgs["mdp"]
@@ -345,7 +350,7 @@ def _main(ap, args):
         fail(e)
     st = trainer.state
     print(f"online: {args.robot} robot, init {info.get('init')}, {'resumed at episode ' + str(st.episode) if trainer.resumed else 'fresh'}; "
-          f"{ocfg.episodes} episodes, utd {ocfg.utd}, batch {st.sac_cfg.batch_size}, lr period {st.sac_cfg.lr_period_updates} "
+          f"{ocfg.episodes} episodes, utd {ocfg.utd}, batch {st.ocfg.batch_size}, lr period {st.sac_cfg.lr_period_updates} "
           f"updates, timing {ocfg.timing}; run dir {args.run_dir}", flush=True)
 
     log = CSVLog(args.run_dir)

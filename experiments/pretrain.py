@@ -16,8 +16,9 @@ standard_set('validation') (NEVER the test set).
 
 --override key=value sets a PretrainConfig ('pretrain.'), SACConfig ('sac.'), MDPConfig ('mdp.') or,
 for --env mjx, RandomizationConfig ('env.') field (a key without prefix: the first of these that has
-it; batch_size, replay_capacity, learning_starts, lr_period_updates are PretrainConfig's, which
-override SACConfig's in pretraining; srcp_jax.cli.apply_pretrain_overrides). Values: ints, floats, true/false, none, and comma-separated
+it; batch_size, replay_capacity, learning_starts are PretrainConfig's only, and its lr_period_updates
+overrides SACConfig's in pretraining, so sac.* spellings of these four are refused;
+srcp_jax.cli.apply_pretrain_overrides). Values: ints, floats, true/false, none, and comma-separated
 tuples (e.g. sac.actor_hidden_sizes=128,128, env.payload_kg=0,1.5). env.enabled=true is --randomize.
 
 --resume: continue from the latest checkpoint in --checkpoint-dir if there is one (configs from the

@@ -82,18 +82,23 @@ def parse_field_value(raw: str, tp, key: str):
     raise ValueError(f"--override {key}: unsupported field type {tp}")
 
 
-def apply_overrides(pairs, cfgs: dict, refuse: dict | None = None):
+def apply_overrides(pairs, cfgs: dict, refuse: dict | None = None, aliases: dict | None = None):
     """`--override PREFIX.FIELD=VALUE` for every CLI. cfgs: prefix -> config dataclass instance
     (e.g. 'sac', 'pretrain', 'online', 'mdp', 'env'); a key without prefix goes to the first config
-    that has the field. refuse: {'prefix.field': why} for keys a CLI does not take. Returns
-    (updated cfgs, {prefix.field: value}); ValueError naming the key (and the valid keys)."""
+    that has the field. refuse: {'prefix.field': why} for keys a CLI does not take (checked before
+    the field exists); aliases: {'old.key': 'prefix.field'} for keys of fields that moved (same
+    meaning, applied and reported under the new key). Returns (updated cfgs, {prefix.field: value});
+    ValueError naming the key (and the valid keys)."""
     out, applied = dict(cfgs), {}
-    refuse = refuse or {}
+    refuse, aliases = refuse or {}, aliases or {}
     for item in pairs:
         if "=" not in item:
             raise ValueError(f"--override expects KEY=VALUE, got {item!r}")
         key, value = item.split("=", 1)
         key = key.strip()
+        if key in refuse:
+            raise ValueError(f"--override {key}: {refuse[key]}")
+        typed, key = key, aliases.get(key, key)
         prefix, _, name = key.rpartition(".")
         has = lambda p: any(f.name == name for f in dataclasses.fields(out[p]))  # noqa: E731
         targets = [prefix] if prefix else [p for p in out if has(p)]
@@ -103,18 +108,23 @@ def apply_overrides(pairs, cfgs: dict, refuse: dict | None = None):
         p = targets[0]
         if f"{p}.{name}" in refuse:
             raise ValueError(f"--override {p}.{name}: {refuse[f'{p}.{name}']}")
-        v = parse_field_value(value, field_types(type(out[p]))[name], key)
+        v = parse_field_value(value, field_types(type(out[p]))[name], typed)
         try:
             out[p] = dataclasses.replace(out[p], **{name: v})
         except (TypeError, ValueError) as e:
-            raise ValueError(f"--override {key}={value}: {e}") from None
+            raise ValueError(f"--override {typed}={value}: {e}") from None
         applied[f"{p}.{name}"] = v
     return out, applied
 
 
-# Fields that pretraining takes from PretrainConfig, not from SACConfig (the data flow of the
-# vectorised loop; `training.pretrain.resolve_sac_config` copies them into the trained SACConfig).
-PRETRAIN_SHARED_FIELDS = ("batch_size", "replay_capacity", "learning_starts", "lr_period_updates")
+# The loops' data-flow fields, OnlineConfig's and PretrainConfig's (`sac.LOOP_FIELDS`, repeated so
+# that this module imports no jax).
+LOOP_FIELDS = ("batch_size", "replay_capacity", "learning_starts")
+# The online CLI's older `sac.` spellings of them: same meaning, applied as `online.`.
+ONLINE_ALIASES = {f"sac.{k}": f"online.{k}" for k in LOOP_FIELDS}
+# `sac.` keys that pretraining takes from PretrainConfig: the loop fields, and the LR period
+# (`training.pretrain.resolve_sac_config` writes PretrainConfig's into the trained SACConfig).
+PRETRAIN_SHARED_FIELDS = (*LOOP_FIELDS, "lr_period_updates")
 
 
 def apply_pretrain_overrides(sac_cfg, pcfg, overrides, mdp_cfg=None, env_cfg=None):

@@ -31,7 +31,8 @@ from srcp_jax.agents import distributions as D
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import Transition, example_transition, replay_init, replay_insert
 
-SMALL = dict(obs_size=6, action_size=3, actor_hidden_sizes=(16, 16), critic_hidden_sizes=(16, 16), batch_size=8)
+SMALL = dict(obs_size=6, action_size=3, actor_hidden_sizes=(16, 16), critic_hidden_sizes=(16, 16))
+B = 128  # the paper's minibatch (OnlineConfig.batch_size)
 
 
 def random_batch(rng, b, obs_size, action_size, lead=()):
@@ -337,7 +338,8 @@ def test_config_roundtrip_and_target_entropy():
         sac.SACConfig(policy="gaussian")
     default = sac.SACConfig()
     assert (default.obs_size, default.action_size, default.discount, default.reward_scale) == (112, 14, 0.85, 10.0)
-    assert (default.batch_size, default.target_update_period, default.tau) == (128, 1000, 1.0)
+    assert (default.target_update_period, default.tau) == (1000, 1.0)
+    assert not hasattr(default, "batch_size")  # a loop field: OnlineConfig / PretrainConfig
     assert default.resolved_target_entropy() == pytest.approx(14 * stats.beta(5, 5).entropy(), rel=1e-9)
     assert sac.SACConfig(target_entropy=-3.0).resolved_target_entropy() == -3.0
 
@@ -378,7 +380,7 @@ def paper_agent():
 @pytest.mark.slow
 def test_critic_loss_truncation_bootstraps_termination_does_not(paper_agent):
     cfg, ag = paper_agent.cfg, paper_agent
-    batch = random_batch(1, cfg.batch_size, cfg.obs_size, cfg.action_size)
+    batch = random_batch(1, B, cfg.obs_size, cfg.action_size)
     key = jax.random.PRNGKey(3)
     loss_fn = jax.jit(lambda batch: sac.critic_loss(ag.critic_params, ag.target_critic_params, ag.actor_params, 0.1, batch, key, cfg))
     zeros, ones = jnp.zeros_like(batch.reward), jnp.ones_like(batch.reward)
@@ -394,7 +396,7 @@ def test_critic_loss_truncation_bootstraps_termination_does_not(paper_agent):
 def paper_update(paper_agent):
     cfg = paper_agent.cfg
     agent = sac.create_agent(jax.random.PRNGKey(42), cfg)
-    batch = random_batch(0, cfg.batch_size, cfg.obs_size, cfg.action_size)
+    batch = random_batch(0, B, cfg.obs_size, cfg.action_size)
     new_agent, metrics = sac.update(agent, batch)
     return agent, batch, new_agent, metrics
 
@@ -433,7 +435,7 @@ def test_update_deterministic_under_seed(paper_update):
 def test_target_update_exactly_every_1000_updates(paper_agent):
     agent = paper_agent
     assert agent.cfg.target_update_period == 1000
-    batch = random_batch(5, agent.cfg.batch_size, agent.cfg.obs_size, agent.cfg.action_size)
+    batch = random_batch(5, B, agent.cfg.obs_size, agent.cfg.action_size)
     init_target = agent.target_critic_params
     flags = []
     for i in range(1, 1002):
@@ -452,7 +454,7 @@ def test_target_update_exactly_every_1000_updates(paper_agent):
 @pytest.mark.slow
 def test_update_many_matches_sequential_updates(paper_agent):
     cfg = paper_agent.cfg
-    batches = random_batch(7, cfg.batch_size, cfg.obs_size, cfg.action_size, lead=(2,))
+    batches = random_batch(7, B, cfg.obs_size, cfg.action_size, lead=(2,))
     scanned, metrics = sac.update_many(paper_agent, batches)
     agent = paper_agent
     for i in range(2):
@@ -469,7 +471,7 @@ def test_update_from_replay_and_vmap_over_seeds(paper_agent):
     cfg = paper_agent.cfg
     ex = example_transition(cfg.obs_size, cfg.action_size)
     buf = replay_insert(replay_init(256, ex), random_batch(9, 200, cfg.obs_size, cfg.action_size))
-    agent, metrics = sac.update_from_replay(paper_agent, buf, num_updates=2)
+    agent, metrics = sac.update_from_replay(paper_agent, buf, num_updates=2, batch_size=B)
     assert int(agent.step) == 2 and metrics["critic_loss"].shape == (2,)
     assert bool(jnp.all(jnp.isfinite(metrics["critic_loss"])))
     assert not np.array_equal(metrics["critic_loss"][0], metrics["critic_loss"][1])
@@ -477,7 +479,7 @@ def test_update_from_replay_and_vmap_over_seeds(paper_agent):
     def train(keys, data):
         agents = jax.vmap(lambda k: sac.create_agent(k, cfg))(keys)
         bufs = jax.vmap(lambda d: replay_insert(replay_init(256, ex), d))(data)
-        return jax.vmap(lambda ag, b: sac.update_from_replay(ag, b, num_updates=2))(agents, bufs)
+        return jax.vmap(lambda ag, b: sac.update_from_replay(ag, b, num_updates=2, batch_size=B))(agents, bufs)
 
     keys = jax.ShapeDtypeStruct((3, 2), jnp.uint32)
     data = jax.tree.map(lambda x: jax.ShapeDtypeStruct((3,) + x.shape, x.dtype), random_batch(9, 200, cfg.obs_size, cfg.action_size))
@@ -490,7 +492,7 @@ def test_update_from_replay_and_vmap_over_seeds(paper_agent):
 def test_tanh_gaussian_update_runs():
     cfg = sac.SACConfig(**SMALL, policy="tanh_gaussian")
     agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
-    agent, metrics = sac.update(agent, random_batch(2, cfg.batch_size, cfg.obs_size, cfg.action_size))
+    agent, metrics = sac.update(agent, random_batch(2, 8, cfg.obs_size, cfg.action_size))
     assert all(np.isfinite(float(v)) for v in metrics.values())
 
 
@@ -530,7 +532,7 @@ def test_agent_checkpoint_roundtrip(tmp_path, paper_agent):
     import orbax.checkpoint as ocp
 
     cfg = paper_agent.cfg
-    agent, _ = sac.update(paper_agent, random_batch(3, cfg.batch_size, cfg.obs_size, cfg.action_size))
+    agent, _ = sac.update(paper_agent, random_batch(3, B, cfg.obs_size, cfg.action_size))
     ckpt = ocp.StandardCheckpointer()
     ckpt.save(tmp_path / "agent", agent)
     ckpt.wait_until_finished()
@@ -539,5 +541,5 @@ def test_agent_checkpoint_roundtrip(tmp_path, paper_agent):
     template = sac.create_agent(jax.random.PRNGKey(99), cfg2)
     restored = ckpt.restore(tmp_path / "agent", jax.tree.map(ocp.utils.to_shape_dtype_struct, template))
     assert tree_equal(restored, agent) and restored.cfg == cfg
-    batch = random_batch(4, cfg.batch_size, cfg.obs_size, cfg.action_size)
+    batch = random_batch(4, B, cfg.obs_size, cfg.action_size)
     assert tree_equal(sac.update(restored, batch)[0], sac.update(agent, batch)[0])

@@ -285,8 +285,8 @@ def test_handoff_semantics(trained):
     assert any(np.any(np.asarray(x)) for x in jax.tree.leaves(pre.actor_opt_state[0].mu))
     assert _sched_counts(h.agent.actor_opt_state) == [n] and int(h.agent.step) == n
 
-    # a fine-tuning config with the online data flow is accepted, other networks are not
-    online = SACConfig(batch_size=128, lr_period_updates=12_000)
+    # a fine-tuning config with another LR schedule is accepted, other networks are not
+    online = SACConfig(lr_period_updates=12_000)
     h = ck.handoff(pre, cfg=online, rng=jax.random.PRNGKey(7))
     assert h.agent.cfg == online and leaves_equal(h.agent.rng, jax.random.PRNGKey(7))
     with pytest.raises(ValueError, match="actor_hidden_sizes"):

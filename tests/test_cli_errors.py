@@ -99,6 +99,28 @@ def test_unknown_override_lists_the_valid_keys(online_cli, tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_loop_override_keys_are_online_ones_and_old_sac_spellings_mean_the_same(online_cli, tmp_path, capsys):
+    """batch_size / replay_capacity / learning_starts are OnlineConfig's: online.* is the key,
+    the older sac.* spelling is applied as online.* (same meaning), nothing lands in SACConfig."""
+    from srcp_jax.cli import ONLINE_ALIASES, apply_overrides
+
+    cfgs = {"online": online.OnlineConfig(), "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()}
+    out, applied = apply_overrides(["sac.batch_size=64", "online.replay_capacity=5000", "learning_starts=7"], cfgs,
+                                   aliases=ONLINE_ALIASES)
+    o = out["online"]
+    assert (o.batch_size, o.replay_capacity, o.learning_starts) == (64, 5000, 7) and out["sac"] == sac.SACConfig()
+    assert set(applied) == {"online.batch_size", "online.replay_capacity", "online.learning_starts"}
+    with pytest.raises(ValueError, match=r"unknown key 'sac.batch_size'; valid keys: online\.\{[^}]*batch_size") as e:
+        apply_overrides(["sac.batch_size=64"], cfgs)  # without the aliases: not a SACConfig field
+    assert "\n" not in str(e.value)
+    # through the CLI: a bad value under the old spelling is a one-line error naming the key typed
+    code, out_, err, msg = run_main(online_cli["main"], ["--override", "sac.batch_size=0", "--run-dir",
+                                                         str(tmp_path / "r")] + TINY, capsys)
+    line = last_line(err)
+    assert code == 2 and "sac.batch_size=0" in line and "batch_size must be a positive int" in line
+    assert "Traceback" not in err and not (tmp_path / "r").exists()
+
+
 def test_out_of_range_discount_is_rejected(online_cli, tmp_path, capsys):
     code, out, err, msg = run_main(online_cli["main"], ["--override", "sac.discount=2", "--run-dir",
                                                         str(tmp_path / "r")] + TINY, capsys)

@@ -17,13 +17,14 @@ from srcp_jax.controller import ControllerConfig
 from srcp_jax.ilc import ILCConfig
 from srcp_jax.model import ArmParams
 from srcp_jax.physics_fit import FitConfig, ParamSpace
+from srcp_jax.training.online_state import OnlineConfig
 from srcp_jax.training.pretrain import PretrainConfig
 from srcp_jax.trajectories import TrajectoryConfig
 
 
 @pytest.mark.parametrize("cfg", [sac.SACConfig(actor_hidden_sizes=(32, 16)), PretrainConfig(lr_period_updates=7),
-                                 mdp.MDPConfig(correct_velocity=False), ArmParams(), ControllerConfig(),
-                                 CoarseSimConfig(), TrajectoryConfig(), ILCConfig(), FitConfig(), ParamSpace()],
+                                 OnlineConfig(batch_size=64), mdp.MDPConfig(correct_velocity=False), ArmParams(),
+                                 ControllerConfig(), CoarseSimConfig(), TrajectoryConfig(), ILCConfig(), FitConfig(), ParamSpace()],
                          ids=lambda c: type(c).__name__)
 def test_every_config_round_trips_through_json(cfg):
     d = json.loads(json.dumps(cfg.to_dict()))
@@ -71,15 +72,26 @@ def test_sac_config_of_older_files_loads_without_utd():
         sac.SACConfig.from_dict({**d, "batchsize": 1})
 
 
+def test_sac_config_of_older_files_loads_without_the_loop_fields():
+    """batch_size, replay_capacity, learning_starts moved to OnlineConfig / PretrainConfig: a
+    SACConfig dict that still holds them loads, and they are no SACConfig fields any more."""
+    d = sac.SACConfig().to_dict()
+    assert not set(sac.LOOP_FIELDS) & set(d)
+    old = {**d, "batch_size": 4096, "replay_capacity": 2_097_152, "learning_starts": 50_000}
+    assert sac.SACConfig.from_dict(old) == sac.SACConfig()
+    with pytest.raises(TypeError):
+        sac.SACConfig(batch_size=128)
+    # the online defaults, as SACConfig's were: the paper's minibatch 128
+    o = OnlineConfig()
+    assert (o.batch_size, o.replay_capacity, o.learning_starts) == (128, 100_000, 1000)
+
+
 @pytest.mark.parametrize("field,value,msg", [
     ("discount", 1.0, r"SACConfig.discount must be in \[0, 1\)"),
     ("discount", -0.1, r"SACConfig.discount must be in \[0, 1\)"),
     ("tau", 0.0, r"SACConfig.tau must be in \(0, 1\]"),
     ("tau", 1.5, r"SACConfig.tau must be in \(0, 1\]"),
-    ("batch_size", 0, "SACConfig.batch_size must be a positive integer"),
     ("obs_size", -1, "SACConfig.obs_size must be a positive integer"),
-    ("replay_capacity", 0, "SACConfig.replay_capacity must be a positive integer"),
-    ("learning_starts", -1, "SACConfig.learning_starts must be an integer >= 0"),
     ("lr_min", 0.0, "SACConfig.lr_min must be a finite number > 0"),
     ("lr_max", float("nan"), "SACConfig.lr_max must be a finite number > 0"),
     ("lr_period_updates", 0, "SACConfig.lr_period_updates must be a positive integer"),
@@ -99,4 +111,16 @@ def test_sac_config_range_checks_name_the_field(field, value, msg):
 def test_sac_config_lr_max_not_below_lr_min_and_defaults_pass():
     with pytest.raises(ValueError, match="SACConfig.lr_max must be >= lr_min"):
         sac.SACConfig(lr_min=1e-3, lr_max=1e-4)
-    sac.SACConfig(discount=0.0, tau=1.0, learning_starts=0)  # the closed ends are allowed
+    sac.SACConfig(discount=0.0, tau=1.0)  # the closed ends are allowed
+
+
+@pytest.mark.parametrize("field,value,msg", [
+    ("batch_size", 0, "batch_size must be a positive int"),
+    ("replay_capacity", 0, "replay_capacity must be a positive int"),
+    ("learning_starts", -1, "learning_starts must be an int >= 0"),
+])
+def test_online_config_checks_the_loop_fields(field, value, msg):
+    with pytest.raises(ValueError, match=msg) as e:
+        OnlineConfig(**{field: value})
+    assert "\n" not in str(e.value)
+    assert OnlineConfig(learning_starts=0).learning_starts == 0

@@ -3,7 +3,7 @@ faults, resume (in-process and after SIGKILL), real-time mode, time-to-2x."""
 
 from __future__ import annotations
 
-import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -23,7 +23,8 @@ from srcp_jax.real_robot import Faults, RealRobot
 from srcp_jax.training import online
 
 ROOT = Path(__file__).resolve().parents[1]
-SAC = dataclasses.replace(sac.SACConfig(), learning_starts=20)
+SAC = sac.SACConfig()
+LEARNING_STARTS = 20  # OnlineConfig.learning_starts of the short runs below
 MDP = mdp.MDPConfig()
 
 
@@ -111,6 +112,43 @@ def test_faults_never_crash_and_stay_safe(agent, step_fn, slow_traj):
     assert res.transitions["reward"].size == 3 and res.transitions["truncated"][-1] == 1
 
 
+def _as_old_format(ckpt_step: Path) -> None:
+    """Rewrite an online checkpoint's state.json as older versions wrote it: the loop fields in
+    the SACConfig dict, none in the OnlineConfig dict."""
+    path = ckpt_step / "state.json"
+    state = json.loads(path.read_text())
+    for k in sac.LOOP_FIELDS:
+        state["configs"]["sac"][k] = state["configs"]["online"].pop(k)
+    path.write_text(json.dumps(state))
+
+
+def test_old_online_checkpoints_keep_their_loop_fields(tmp_path):
+    """Checkpoints written when batch_size / replay_capacity / learning_starts were SACConfig's
+    load with them in the OnlineConfig, so a resumed old run keeps its batch size; new ones write
+    them in the OnlineConfig only."""
+    cfg = sac.SACConfig()
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
+    oc = online.OnlineConfig(batch_size=64, replay_capacity=5000, learning_starts=7)
+    st = online.OnlineState(agent=agent, acting_params=agent.actor_params, episode=1, transitions=0, updates=0,
+                            robot_time_s=0.0, eval_robot_time_s=0.0, wall_s=0.0, sac_cfg=cfg, mdp_cfg=MDP, ocfg=oc,
+                            info={})
+    step = online.save_checkpoint(tmp_path / "run", st)
+    written = json.loads((step / "state.json").read_text())["configs"]
+    assert not set(sac.LOOP_FIELDS) & set(written["sac"])
+    assert {k: written["online"][k] for k in sac.LOOP_FIELDS} == {"batch_size": 64, "replay_capacity": 5000,
+                                                                  "learning_starts": 7}
+    assert online.load_checkpoint(tmp_path / "run").ocfg == oc
+    _as_old_format(step)
+    back = online.load_checkpoint(tmp_path / "run")
+    assert back.ocfg == oc and back.sac_cfg == cfg
+    # the committed policies (older format) load; their stored loop fields reach the OnlineConfig
+    for d in sorted((ROOT / "models").glob("*/ckpt")):
+        stored = json.loads((d / (d / "latest").read_text().strip() / "state.json").read_text())["configs"]
+        got = online.load_checkpoint(d).ocfg
+        for k in sac.LOOP_FIELDS:
+            assert getattr(got, k) == stored["online"].get(k, stored["sac"].get(k)), (d, k)
+
+
 def test_trajectories_to_factor_by_hand():
     # baseline 6, factor 2 -> threshold 3; window 2 moving means: 10, 9, 7, 5, 3, 2, 2.5, 2
     x = [10, 8, 6, 4, 2, 2, 3, 1]
@@ -128,7 +166,7 @@ def _robot():
 def test_resume_equals_uninterrupted(tmp_path, slow_traj, short_traj):
     train = tset(slow_traj, short_traj, neutral_move(0.2, 2.0))
     ev = tset(short_traj)
-    oc = online.OnlineConfig(episodes=3, eval_every=0, seed=5)
+    oc = online.OnlineConfig(episodes=3, eval_every=0, seed=5, learning_starts=LEARNING_STARTS)
     a = online.OnlineTrainer(_robot(), train, ev, tmp_path / "a", sac_cfg=SAC, mdp_cfg=MDP, ocfg=oc).train()
     b1 = online.OnlineTrainer(_robot(), train, ev, tmp_path / "b", sac_cfg=SAC, mdp_cfg=MDP, ocfg=oc)
     b1.train(stop_after_episodes=2)
@@ -157,7 +195,7 @@ def test_resume_equals_uninterrupted(tmp_path, slow_traj, short_traj):
 @pytest.mark.slow
 def test_realtime_mode_runs_at_20hz_with_concurrent_learner(tmp_path, short_traj):
     train = tset(short_traj, neutral_move(0.05, 0.5))
-    oc = online.OnlineConfig(episodes=2, eval_every=0, timing="realtime")
+    oc = online.OnlineConfig(episodes=2, eval_every=0, timing="realtime", learning_starts=LEARNING_STARTS)
     tr = online.OnlineTrainer(_robot(), train, tset(short_traj), tmp_path / "rt", sac_cfg=SAC, mdp_cfg=MDP, ocfg=oc)
     tr.train(stop_after_episodes=1)  # compiles
     t0 = time.perf_counter()
@@ -165,7 +203,7 @@ def test_realtime_mode_runs_at_20hz_with_concurrent_learner(tmp_path, short_traj
     wall = time.perf_counter() - t0
     steps = int(train.lengths[tr._order[1]]) - 1
     assert wall >= 0.05 * steps * 0.95  # paced at wall-clock 20 Hz
-    assert st.updates == st.transitions - SAC.learning_starts + 1  # utd 1 once learning started
+    assert st.updates == st.transitions - LEARNING_STARTS + 1  # utd 1 once learning started
     m = online.load_episode_transitions(tmp_path / "rt" / "episodes" / "ep_000001.npz")
     assert m["reward"].size == steps
 
@@ -176,7 +214,7 @@ def test_sigkill_resume_cli(tmp_path):
     finished episode's data is on disk; the result equals an uninterrupted run."""
     args = [sys.executable, str(ROOT / "experiments" / "online.py"), "--episodes", "4", "--eval-every", "0",
             "--train-trajectories", "16", "--max-train-length", "90", "--no-robot-noise", "--no-tqdm",
-            "--override", "sac.learning_starts=30"]
+            "--override", "online.learning_starts=30"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     ref = subprocess.run(args + ["--run-dir", str(tmp_path / "ref")], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=600)

@@ -151,17 +151,17 @@ def test_pretrain_overrides_reach_every_config():
 def test_fine_tuning_keeps_the_checkpoints_objective(monkeypatch):
     """A pretrained temperature fits the target entropy it was trained against: init from a
     checkpoint keeps the checkpoint's objective fields unless the user sets them, and takes the
-    loop fields (batch size) from the fine-tuning config."""
+    other fields (the LR schedule) from the fine-tuning config."""
     from srcp_jax import policy as policy_lib
     from srcp_jax.training import online
 
     pre_cfg = sac.SACConfig(action_size=7, target_entropy_concentration=50.0, discount=0.9, beta_param_scale=300.0)
     pre = sac.create_agent(jax.random.PRNGKey(0), pre_cfg)
     monkeypatch.setattr(policy_lib, "load_agent_any", lambda path, seed_index=0: (pre, mdp.MDPConfig()))
-    ft = sac.SACConfig(action_size=7, batch_size=64)  # paper objective: c = 5, discount 0.85
+    ft = sac.SACConfig(action_size=7, lr_max=5e-4)  # paper objective: c = 5, discount 0.85
     agent, _, info = online.init_agent("checkpoint", ft, 0, "ckpt")
     assert agent.cfg.target_entropy_concentration == 50.0 and agent.cfg.discount == 0.9
-    assert agent.cfg.beta_param_scale == 300.0 and agent.cfg.batch_size == 64
+    assert agent.cfg.beta_param_scale == 300.0 and agent.cfg.lr_max == 5e-4
     assert info["objective_from_checkpoint"]["target_entropy_concentration"] == 50.0
     agent, _, info = online.init_agent("checkpoint", ft, 0, "ckpt", explicit={"target_entropy_concentration"})
     assert agent.cfg.target_entropy_concentration == 5.0 and agent.cfg.discount == 0.9

@@ -152,7 +152,8 @@ def test_metrics_namespaced_and_no_recompile(run, trainer):
     assert trainer.trace_counts["init"] == 1  # ... without re-tracing init for its parameter shapes
     # derived LR period: 100 episodes x mean episode length (in updates, replay ratio 1)
     assert trainer.sac_cfg.lr_period_updates == round(100 * mean_episode_steps(trainer.env))
-    assert trainer.sac_cfg.batch_size == PCFG.batch_size
+    # ... the only field resolved into the SACConfig; batch, replay and start stay PretrainConfig's
+    assert dataclasses.replace(trainer.sac_cfg, lr_period_updates=SACConfig().lr_period_updates) == SACConfig()
 
 
 @pytest.mark.slow

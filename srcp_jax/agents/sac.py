@@ -82,7 +82,6 @@ class SACConfig(configs.Config):
     # SAC.
     discount: float = 0.85
     reward_scale: float = 10.0
-    batch_size: int = 128
     target_update_period: int = 1000
     tau: float = 1.0
     init_temperature: float = 0.1
@@ -95,10 +94,8 @@ class SACConfig(configs.Config):
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
-    # Data flow of the online loop (pretraining takes these from PretrainConfig,
-    # `training.pretrain.resolve_sac_config`; the online loop's utd is OnlineConfig.utd).
-    replay_capacity: int = 100_000
-    learning_starts: int = 1000
+    # The loops' data flow (batch size, replay capacity, learning starts, utd) is theirs:
+    # `training.online_state.OnlineConfig`, `training.pretrain.PretrainConfig`.
 
     def __post_init__(self):
         if self.policy not in POLICIES:
@@ -129,10 +126,15 @@ class SACConfig(configs.Config):
 # Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
 # step) was never read from SACConfig by either loop (the online loop's is OnlineConfig.utd,
 # pretraining's follows from PretrainConfig.updates_per_iteration), so dropping it changes nothing.
-LEGACY_FIELDS = {"utd": "unused; the online loop's is OnlineConfig.utd"}
+# `batch_size`, `replay_capacity`, `learning_starts` are the loops' data flow: pretraining
+# checkpoints hold them in PretrainConfig as well, and an online checkpoint's are moved into its
+# OnlineConfig on loading (`training.online_state.load_checkpoint`), so a resumed run keeps them.
+LOOP_FIELDS = ("batch_size", "replay_capacity", "learning_starts")
+LEGACY_FIELDS = {"utd": "unused; the online loop's is OnlineConfig.utd",
+                 **{k: f"a loop's field: OnlineConfig.{k} / PretrainConfig.{k}" for k in LOOP_FIELDS}}
 
-_POSITIVE_INTS = ("obs_size", "action_size", "num_critics", "beta_num_proposals", "batch_size",
-                  "target_update_period", "lr_period_updates", "replay_capacity")
+_POSITIVE_INTS = ("obs_size", "action_size", "num_critics", "beta_num_proposals", "target_update_period",
+                  "lr_period_updates")
 _POSITIVE_FLOATS = ("beta_param_scale", "init_temperature", "target_entropy_concentration", "lr_min", "lr_max",
                     "adam_eps", "tanh_gaussian_min_std", "reward_scale")
 # field -> (low, high, low inclusive, high inclusive)
@@ -147,8 +149,6 @@ def _range_error(cfg: SACConfig):
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
             return f"SACConfig.{name} must be a positive integer, got {v!r}"
-    if cfg.learning_starts < 0 or isinstance(cfg.learning_starts, bool):
-        return f"SACConfig.learning_starts must be an integer >= 0, got {cfg.learning_starts!r}"
     for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
         if not getattr(cfg, name) or min(getattr(cfg, name)) <= 0:
             return f"SACConfig.{name} must be positive layer widths, got {getattr(cfg, name)}"
@@ -387,9 +387,11 @@ def update_many(agent: SACAgent, batches: Transition):
     return jax.lax.scan(update, agent, batches)
 
 
-@functools.partial(jax.jit, static_argnames=("num_updates", "batch_sharding"))
-def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int, batch_sharding=None):
-    """`num_updates` updates, each on a fresh uniform minibatch of `cfg.batch_size` from `buffer`.
+@functools.partial(jax.jit, static_argnames=("num_updates", "batch_size", "batch_sharding"))
+def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int, *, batch_size: int,
+                       batch_sharding=None):
+    """`num_updates` updates, each on a fresh uniform minibatch of `batch_size` (static: the
+    minibatch shape; the loop's config holds it, e.g. `PretrainConfig.batch_size`) from `buffer`.
 
     Minibatch keys are split from the agent's rng, so a seed still reproduces the run.
     `batch_sharding` (optional, e.g. `NamedSharding(mesh, P('data'))`): a sharding constraint on
@@ -399,7 +401,7 @@ def update_from_replay(agent: SACAgent, buffer: ReplayBuffer, num_updates: int, 
 
     def body(agent, _):
         rng, k_sample = jax.random.split(agent.rng)
-        batch = replay_sample(buffer, k_sample, agent.cfg.batch_size)
+        batch = replay_sample(buffer, k_sample, batch_size)
         if batch_sharding is not None:
             batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, batch_sharding), batch)
         return update(agent.replace(rng=rng), batch)

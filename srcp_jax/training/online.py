@@ -10,10 +10,11 @@ step (reward against the uncorrected reference) and (s, u, r, s', terminal, trun
 
 Timing of learning (`OnlineConfig.update_timing`):
   * "episode_end" (default, fast mode): after each episode, utd x (transitions of the episode)
-    SAC updates at minibatch 128 (`sac.update_many` in chunks). Equivalent to updating as data
-    arrives because the acting actor only changes between episodes ("the weights of the actor
-    network are updated after each episode"); the one difference is that the minibatches of an
-    episode's updates may contain any of that episode's transitions.
+    SAC updates at minibatch `OnlineConfig.batch_size` (128; `sac.update_many` in chunks),
+    once `learning_starts` transitions are stored. Equivalent to updating as data arrives because
+    the acting actor only changes between episodes ("the weights of the actor network are updated
+    after each episode"); the one difference is that the minibatches of an episode's updates may
+    contain any of that episode's transitions.
   * "per_step": utd updates after every transition (as data arrives). With
     `acting_update="step"` the acting actor is also replaced after every step (an ablation).
   * timing="realtime": the robot runs at wall-clock 20 Hz in the calling thread while a learner
@@ -28,9 +29,9 @@ Persistence (run directory): `episodes/ep_XXXXXX.npz` (transitions + the episode
 when an episode ends: no collected data is ever lost), `ckpt/ep_XXXXXX/{agent.npz,state.json}`
 (the whole agent: actor, critics, targets, the three optimiser states, log_alpha, update rng and
 counter; counters, configs, acting actor; `ckpt/latest` replaced atomically). The replay buffer is
-rebuilt from the episode files on resume (the last `replay_capacity` transitions, in order), so a
-run killed at any moment (SIGKILL) resumes from its last checkpoint losing at most the episode in
-flight. RNG: episode e uses `fold_in(PRNGKey(seed), e)` for its actions and
+rebuilt from the episode files on resume (the last `OnlineConfig.replay_capacity` transitions, in
+order), so a run killed at any moment (SIGKILL) resumes from its last checkpoint losing at most the
+episode in flight. RNG: episode e uses `fold_in(PRNGKey(seed), e)` for its actions and
 `np.random.default_rng([seed, e])` for its minibatch indices, so a resumed run equals an
 uninterrupted one (given a deterministic robot).
 
@@ -100,7 +101,8 @@ def init_agent(kind: str, sac_cfg: sac.SACConfig, seed: int, checkpoint: Optiona
     online checkpoint: actor, critics, targets, alpha carried by `checkpoint.handoff`). From a
     checkpoint the networks and the objective (`checkpoint.OBJECTIVE_FIELDS`: target entropy,
     discount, reward scale) are the checkpoint's, except objective fields named in `explicit`
-    (the SACConfig fields the user set); the loop fields (batch, lr, replay) are `sac_cfg`'s."""
+    (the SACConfig fields the user set); the LR schedule is `sac_cfg`'s (batch size and replay are
+    the OnlineConfig's)."""
     if kind == "random":
         return sac.create_agent(jax.random.PRNGKey(seed), sac_cfg), None, {"init": "random"}
     if kind != "checkpoint":
@@ -142,7 +144,7 @@ class OnlineTrainer:
             st.ocfg = dataclasses.replace(st.ocfg, episodes=ocfg.episodes, eval_every=ocfg.eval_every,
                                           eval_trajectories=ocfg.eval_trajectories)
             self.state = st
-            self.replay = rebuild_replay(self.run_dir, st.episode, st.sac_cfg.replay_capacity, st.sac_cfg.obs_size,
+            self.replay = rebuild_replay(self.run_dir, st.episode, st.ocfg.replay_capacity, st.sac_cfg.obs_size,
                                          st.sac_cfg.action_size)
             self.resumed = True
         else:
@@ -157,7 +159,7 @@ class OnlineTrainer:
             self.state = OnlineState(agent=agent, acting_params=agent.actor_params, episode=0, transitions=0,
                                      updates=0, robot_time_s=0.0, eval_robot_time_s=0.0, wall_s=0.0, sac_cfg=cfg,
                                      mdp_cfg=mdp_cfg, ocfg=ocfg, info=dict(info or {}))
-            self.replay = HostReplay(cfg.replay_capacity, cfg.obs_size, cfg.action_size)
+            self.replay = HostReplay(ocfg.replay_capacity, cfg.obs_size, cfg.action_size)
             self.resumed = False
         st = self.state
         self._train_step = policy_lib.make_policy_step(st.sac_cfg, st.mdp_cfg, False)
@@ -174,7 +176,7 @@ class OnlineTrainer:
         """n SAC updates on uniform minibatches of the host replay (chunks of _CHUNK, then singles).
         Metrics (one dict per chunk, its mean, and per single update) are fetched once at the end,
         so the updates are dispatched without waiting for each other."""
-        B = agent.cfg.batch_size
+        B = self.state.ocfg.batch_size
         device_metrics = []
         done = 0
         while n - done >= _CHUNK:
@@ -230,7 +232,7 @@ class OnlineTrainer:
             for fn in (self._train_step, self._eval_step):
                 jax.block_until_ready(fn(st.acting_params, hist, carry, jnp.zeros(14, jnp.float32), p_o, np.bool_(True),
                                          *ref, np.int32(0), jax.random.PRNGKey(0)))
-        B = st.sac_cfg.batch_size
+        B = st.ocfg.batch_size
         batch = Transition(obs=jnp.zeros((B, 112)), action_u=jnp.full((B, st.sac_cfg.action_size), 0.5), reward=jnp.zeros(B),
                            next_obs=jnp.zeros((B, 112)), terminal=jnp.zeros(B), truncated=jnp.zeros(B))
         jax.block_until_ready(sac.update(st.agent, batch)[0].step)  # result discarded
@@ -269,7 +271,7 @@ class OnlineTrainer:
                         with self._lock:
                             self.replay.add(Transition(**tr))
                             st.transitions += 1
-                        if len(self.replay) >= st.sac_cfg.learning_starts:
+                        if len(self.replay) >= ocfg.learning_starts:
                             st.agent, m = self._updates(st.agent, ocfg.utd, rng)
                             st.updates += ocfg.utd
                             acc.extend(m)
@@ -285,7 +287,7 @@ class OnlineTrainer:
                     if n_new:
                         self.replay.add(Transition(**res.transitions))
                     st.transitions += n_new
-                    if len(self.replay) >= st.sac_cfg.learning_starts and n_new:
+                    if len(self.replay) >= ocfg.learning_starts and n_new:
                         st.agent, upd_metrics = self._updates(st.agent, ocfg.utd * n_new, rng)
                         st.updates += ocfg.utd * n_new
                 st.acting_params = st.agent.actor_params  # the acting copy changes between episodes
@@ -340,12 +342,12 @@ class _Learner:
         with self.tr._lock:
             self.tr.replay.add(Transition(**tr))
             self.st.transitions += 1
-            if len(self.tr.replay) >= self.st.sac_cfg.learning_starts:
+            if len(self.tr.replay) >= self.st.ocfg.learning_starts:
                 self.target += self.st.ocfg.utd
         return None
 
     def _run(self):
-        B = self.st.sac_cfg.batch_size
+        B = self.st.ocfg.batch_size
         while not self._stop.is_set():
             with self.tr._lock:
                 pending = self.target - self.done

@@ -31,11 +31,13 @@ TIMINGS = ("fast", "realtime")
 
 @dataclasses.dataclass(frozen=True)
 class OnlineConfig(configs.Config):
-    """Data flow of the online loop (the SAC maths is `SACConfig`; its batch_size (128),
-    learning_starts, replay_capacity are the online defaults and are used as they are)."""
+    """Data flow of the online loop (the SAC maths, the LR schedule included, is `SACConfig`)."""
 
     episodes: int = 1000  # training trajectories on the robot
     utd: int = 1  # SAC updates per transition (the paper's replay ratio 1)
+    batch_size: int = 128  # minibatch of each SAC update (the paper's)
+    replay_capacity: int = 100_000  # transitions kept (the last ones; rebuilt from episodes/ on resume)
+    learning_starts: int = 1000  # transitions in the replay buffer before the first update
     lr_period_episodes: float = 100.0  # triangular LR full cycle, in episodes (-> updates, below)
     update_timing: str = "episode_end"
     acting_update: str = "episode"  # "episode" (paper) | "step" (ablation; needs per_step updates)
@@ -49,11 +51,12 @@ class OnlineConfig(configs.Config):
 
     def __post_init__(self):
         errs = []
-        for name in ("episodes", "utd", "checkpoint_every", "keep_checkpoints", "eval_trajectories"):
+        for name in ("episodes", "utd", "batch_size", "replay_capacity", "checkpoint_every", "keep_checkpoints",
+                     "eval_trajectories"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
                 errs.append(f"{name} must be a positive int, got {v!r}")
-        for name in ("eval_every", "max_missing_readings", "seed"):
+        for name in ("learning_starts", "eval_every", "max_missing_readings", "seed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 errs.append(f"{name} must be an int >= 0, got {v!r}")
@@ -124,7 +127,7 @@ def load_checkpoint(path) -> OnlineState:
     f = agent_io.read_online(path)
     state = f.state
     try:
-        ocfg = OnlineConfig.from_dict(state["configs"]["online"])
+        ocfg = OnlineConfig.from_dict(_with_loop_fields(state["configs"]["online"], state["configs"]["sac"]))
     except Exception as e:
         raise CheckpointError(f"corrupt online checkpoint {f.step}: {type(e).__name__}: {e}") from None
     return OnlineState(agent=f.agent, acting_params=f.acting_params, episode=int(state["episode"]),
@@ -132,6 +135,13 @@ def load_checkpoint(path) -> OnlineState:
                        robot_time_s=float(state["robot_time_s"]), eval_robot_time_s=float(state["eval_robot_time_s"]),
                        wall_s=float(state["wall_s"]), sac_cfg=f.sac_cfg, mdp_cfg=f.mdp_cfg, ocfg=ocfg,
                        info=state.get("info", {}))
+
+
+def _with_loop_fields(online: dict, sac_dict: dict) -> dict:
+    """An online config dict with the loop fields that older checkpoints kept in their SACConfig
+    (`sac.LOOP_FIELDS`) moved in, so a resumed old run keeps its batch size, replay and start."""
+    moved = {k: sac_dict[k] for k in sac.LOOP_FIELDS if k in sac_dict and k not in online}
+    return {**online, **moved}
 
 
 def save_episode(run_dir, episode: int, res: EpisodeResult, metrics: dict) -> Path:

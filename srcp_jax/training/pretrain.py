@@ -166,9 +166,9 @@ def mean_episode_steps(env) -> float:
 
 
 def resolve_sac_config(sac_cfg: sac.SACConfig, pcfg: PretrainConfig, env) -> sac.SACConfig:
-    """The SACConfig actually trained with: `batch_size`, `replay_capacity`, `learning_starts` come
-    from the PretrainConfig (SACConfig's data-flow fields are the online loop's), `lr_period_updates`
-    is the PretrainConfig's or derived from the env's mean episode length (see PretrainConfig)."""
+    """The SACConfig actually trained with: `lr_period_updates` is the PretrainConfig's or derived
+    from the env's mean episode length (see PretrainConfig); batch size, replay capacity and
+    learning starts are the PretrainConfig's own and are read from it."""
     if sac_cfg.obs_size != env.obs_size or sac_cfg.action_size != env.action_size:
         raise ValueError(
             f"SACConfig obs/action size ({sac_cfg.obs_size}, {sac_cfg.action_size}) does not match the env's "
@@ -177,8 +177,7 @@ def resolve_sac_config(sac_cfg: sac.SACConfig, pcfg: PretrainConfig, env) -> sac
     period = pcfg.lr_period_updates
     if period is None:
         period = max(1, int(round(pcfg.lr_period_episodes * mean_episode_steps(env))))
-    return dataclasses.replace(sac_cfg, batch_size=pcfg.batch_size, replay_capacity=pcfg.replay_capacity,
-                               learning_starts=pcfg.learning_starts, lr_period_updates=int(period))
+    return dataclasses.replace(sac_cfg, lr_period_updates=int(period))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -353,7 +352,8 @@ class Pretrainer:
             return agent, zeros, jnp.float32(0.0)
 
         def do(agent):
-            agent, m = sac.update_from_replay(agent, replay, n, batch_sharding=self.batch_sharding)
+            agent, m = sac.update_from_replay(agent, replay, n, batch_size=self.pcfg.batch_size,
+                                                 batch_sharding=self.batch_sharding)
             return agent, {k: jnp.mean(m[k]).astype(jnp.float32) for k in _UPDATE_KEYS}
 
         def skip(agent):
