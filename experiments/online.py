@@ -53,7 +53,7 @@ from srcp_jax.training import checkpoint as ckpt_lib  # noqa: E402
 from srcp_jax.training import online  # noqa: E402
 
 from srcp_jax.cli import apply_overrides as cli_apply_overrides  # noqa: E402
-from srcp_jax.cli import ONLINE_ALIASES, HelpFormatter  # noqa: E402
+from srcp_jax.cli import ONLINE_ALIASES, HelpFormatter, one_line  # noqa: E402
 from srcp_jax.training.run_log import read_evals, read_metrics  # noqa: E402
 
 BASELINE_JSON = "results/baseline_error_stats.json"
@@ -179,13 +179,9 @@ def build_parser():
     return ap
 
 
-def _one_line(msg) -> str:
-    return " ".join(str(msg).split())
-
-
 def fail(msg):
     """Exit with a one-line error (status 1): for inputs that exist but cannot be used."""
-    raise SystemExit(f"online.py: error: {_one_line(msg)}")
+    raise SystemExit(f"online.py: error: {one_line(msg)}")
 
 
 def resume_checkpoint(ckpt_dir) -> "online.OnlineState":
@@ -205,7 +201,7 @@ def resume_checkpoint(ckpt_dir) -> "online.OnlineState":
     if got.skipped:
         moved = ckpt_lib.set_latest(ckpt_dir, got.step, [p for p, _ in got.skipped])
         for p, why in got.skipped:
-            print(f"resume: checkpoint {p} is damaged ({_one_line(why)})", flush=True)
+            print(f"resume: checkpoint {p} is damaged ({one_line(why)})", flush=True)
         print(f"resume: using the previous intact checkpoint {got.step} (episode {got.value.episode}); "
               f"damaged checkpoint(s) moved to {', '.join(str(m) for m in moved) or '-'}", flush=True)
     else:
@@ -281,7 +277,7 @@ def _main(ap, args):
         cfgs, applied = cli_apply_overrides(args.override, {"online": ocfg, "sac": sac.SACConfig(), "mdp": mdp.MDPConfig()},
                                             aliases=ONLINE_ALIASES)
     except ValueError as e:
-        ap.error(_one_line(e))
+        ap.error(one_line(e))
     ocfg, sac_cfg, mdp_cfg = cfgs["online"], cfgs["sac"], cfgs["mdp"]
     if not any(o.split("=", 1)[0].strip() in ("sac.action_size", "action_size") for o in args.override):
         sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))  # 7 without velocity corrections

@@ -11,6 +11,11 @@ import typing
 import numpy as np
 
 
+def one_line(x) -> str:
+    """A message (an exception's text, say) on one line: whitespace runs become one space."""
+    return " ".join(str(x).split())
+
+
 def _number(s: str, cast):
     try:
         return cast(s)

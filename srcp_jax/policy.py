@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srcp_jax import mdp
+from srcp_jax.cli import one_line
 from srcp_jax.agent_io import CheckpointError, read_online
 from srcp_jax.agent_io import load_agent_any  # noqa: F401  (either checkpoint kind, no training import)
 from srcp_jax.agents import sac
@@ -176,10 +177,6 @@ class ReferenceCorrector:
 # ------------------------------------------------------------------------------------------------
 
 
-def _one_line(x) -> str:
-    return " ".join(str(x).split())
-
-
 def _load_step(step: Path, seed_index: int):
     """(agent, mdp_cfg) of one checkpoint step: an online-loop step (`ep_*`, state.json) or a
     pretraining step (`step_*`, meta.json); CheckpointError if it is damaged."""
@@ -217,9 +214,9 @@ def load_policy(path, seed_index: int = 0, say: Optional[Callable[[str], None]] 
             got = ck.load_newest_intact(p, lambda s: _load_step(s, seed_index))
             (agent, mdp_cfg), step, skipped = got.value, got.step, got.skipped
     except (CheckpointError, OSError, ValueError, IndexError, KeyError) as e:
-        raise ValueError(f"cannot load policy checkpoint {path}: {_one_line(e)}") from None
+        raise ValueError(f"cannot load policy checkpoint {path}: {one_line(e)}") from None
     for s, why in skipped:
-        say(f"checkpoint {s} is damaged ({_one_line(why)}); skipped")
+        say(f"checkpoint {s} is damaged ({one_line(why)}); skipped")
     say(f"using checkpoint {step}{' (the previous intact one)' if skipped else ''}")
     return agent, mdp_cfg, step
 

@@ -84,6 +84,7 @@ import numpy as np
 from srcp_jax import baxter_facts as bf
 from srcp_jax import kinematics as kin
 from srcp_jax import provenance
+from srcp_jax.cli import one_line
 from srcp_jax.configs import Config
 
 FORMAT_VERSION = "srcp_jax.trajectories/1"  # layout of the saved file
@@ -937,7 +938,7 @@ def resolve_set(spec: str, n: Optional[int], cache_dir: Optional[PathLike]) -> T
     try:
         return load(spec)
     except (ValueError, OSError) as e:
-        raise ValueError(f"cannot load trajectory set {spec}: {' '.join(str(e).split())}") from None
+        raise ValueError(f"cannot load trajectory set {spec}: {one_line(e)}") from None
 
 
 def _collision_available() -> bool:
