@@ -2,10 +2,15 @@
 # One GPU command: MJX pretraining of several option variants side by side on one GPU (one process
 # per variant, SEEDS seeds vmapped in each), then each seed's agent exported (~1 MB) and packed.
 #   SEEDS=3 TL=470 bash experiments/gpu_sweep.sh [variant ...]     (default: every variant below)
-# Writes $OUT/<variant>/{pretrain/summary.json,evals.jsonl,...} and $OUT/agents_<variant>.tar.gz;
-# prints one line per variant and seed last (validation Σ and improvement on the nominal MJX env).
+#   RESUME=runs/sweep1 ... : continue each variant from <RESUME>/<variant>.tar.gz of an earlier call
+#                            (its checkpoint without replay, and its evals.jsonl / summary.json)
+# Writes $OUT/<variant>.tar.gz (pretrain/{summary.json,evals.jsonl,metrics.csv}, log.txt, agents/,
+# ck/ = the latest checkpoint without replay) and $OUT/sweep.json (the last eval of each variant);
+# few files, because a device call returns at most 8. Prints one line per variant last
+# (validation Σ and improvement on the nominal MJX env; cumulative wall-clock over resumed calls).
+# NO_WHEELS=1 skips installing .whl/ (a machine that has MuJoCo); ENVKIND=toy tests the script on a CPU.
 set -uo pipefail
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1
+[ -n "${NO_WHEELS:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 SEEDS=${SEEDS:-3}; TL=${TL:-470}; STEPS=${STEPS:-30000000}; EVAL_EVERY=${EVAL_EVERY:-300000}
@@ -21,29 +26,42 @@ V[plus_c150]="$PLUS --override sac.target_entropy_concentration=150 --override e
 NAMES=("$@"); [ ${#NAMES[@]} -eq 0 ] && NAMES=(paper plus plus_nopayload plus_c150)
 FRAC=$(python3 -c "print(min(0.9, 0.92 / ${#NAMES[@]}))")
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+W=/tmp/sweep_work; rm -rf "$W"; mkdir -p "$W"
 for n in "${NAMES[@]}"; do
   [ -v "V[$n]" ] || { echo "unknown variant $n (known: ${!V[*]})"; exit 2; }
-  mkdir -p "$OUT/$n"
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC python3 experiments/pretrain.py --env mjx --randomize --seeds "$SEEDS" \
-    --steps "$STEPS" --eval-every "$EVAL_EVERY" --time-limit-s "$TL" --checkpoint-dir "/tmp/ck_$n" \
-    --no-replay-in-checkpoint --out "$OUT/$n/pretrain" --no-tqdm ${V[$n]} > "$OUT/$n/log.txt" 2>&1 &
+  mkdir -p "$W/$n"
+  FLAGS="$([ "${ENVKIND:-mjx}" = mjx ] && echo --randomize) --seeds $SEEDS ${V[$n]}"
+  if [ -n "${RESUME:-}" ]; then  # configs come from the checkpoint; only steps / eval_every may change
+    tar -C "$W/$n" -xzf "$RESUME/$n.tar.gz" || { echo "no $RESUME/$n.tar.gz"; exit 2; }
+    rm -rf "$W/$n/agents"; mv "$W/$n/log.txt" "$W/$n/log_prev.txt" 2>/dev/null; FLAGS="--resume"
+  fi
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC python3 experiments/pretrain.py --env "${ENVKIND:-mjx}" $FLAGS \
+    --steps "$STEPS" --eval-every "$EVAL_EVERY" --time-limit-s "$TL" --checkpoint-dir "$W/$n/ck" \
+    --no-replay-in-checkpoint --out "$W/$n/pretrain" --no-tqdm > "$W/$n/log.txt" 2>&1 &
 done
 wait
 for n in "${NAMES[@]}"; do
-  python3 experiments/export_agents.py --checkpoint "/tmp/ck_$n" --out "$OUT/$n/agents" > "$OUT/$n/export.txt" 2>&1 \
-    && tar -C "$OUT/$n" -czf "$OUT/agents_$n.tar.gz" agents && rm -rf "$OUT/$n/agents"
-  [ -d "$OUT/$n/pretrain/tb" ] && rm -rf "$OUT/$n/pretrain/tb"
-  grep -v "Failed to import" "$OUT/$n/log.txt" | tail -3
+  python3 experiments/export_agents.py --checkpoint "$W/$n/ck" --out "$W/$n/agents" > "$W/$n/export.txt" 2>&1
+  rm -rf "$W/$n/pretrain/tb"
+  latest=$(cat "$W/$n/ck/latest" 2>/dev/null)  # keep only the latest checkpoint
+  [ -n "$latest" ] && find "$W/$n/ck" -mindepth 1 -maxdepth 1 -type d ! -name "$(basename "$latest")" -exec rm -rf {} +
+  tar -C "$W/$n" -czf "$OUT/$n.tar.gz" .
+  grep -v "Failed to import" "$W/$n/log.txt" | tail -3
 done
-python3 - "$OUT" "${NAMES[@]}" <<'PY'
+python3 - "$W" "$OUT/sweep.json" "${NAMES[@]}" <<'PY'
 import json, sys, os
-out, names = sys.argv[1], sys.argv[2:]
+work, dest, names = sys.argv[1], sys.argv[2], sys.argv[3:]
+table = {}
 for n in names:
-    p = os.path.join(out, n, "pretrain", "evals.jsonl")
+    p = os.path.join(work, n, "pretrain", "evals.jsonl")
     rows = [json.loads(l) for l in open(p)] if os.path.exists(p) else []
+    wall = lambda r: r.get("wall_s_cumulative", r["wall_s"])
+    first = {x: next(((r["env_steps"], round(wall(r))) for r in rows
+                      if max(r["per_seed"]["eval/improvement_x"]) >= x), None) for x in (2.0, 3.0, 4.0)}
+    table[n] = {"last": rows[-1] if rows else None, "first_seed_reaching": {f"{x:g}x": v for x, v in first.items()}}
     for r in rows[-1:]:
         ps = r["per_seed"]
-        print(f"{n:16s} steps {r['env_steps']:>9d} wall {r['wall_s']:6.0f}s  Σ {['%.2f' % x for x in ps['eval/joint_err_sum_1e2rad']]}  x {['%.2f' % x for x in ps['eval/improvement_x']]}")
-    first3 = next((r for r in rows if max(r["per_seed"]["eval/improvement_x"]) >= 3.0), None)
-    print(f"{n:16s} first eval with a seed >= 3x: {None if first3 is None else (first3['env_steps'], round(first3['wall_s']))}")
+        print(f"{n:16s} steps {r['env_steps']:>9d} wall {wall(r):6.0f}s  Σ {['%.2f' % x for x in ps['eval/joint_err_sum_1e2rad']]}  x {['%.2f' % x for x in ps['eval/improvement_x']]}")
+    print(f"{n:16s} first eval with a seed >= 2x/3x/4x (steps, cumulative wall s): {first[2.0]} {first[3.0]} {first[4.0]}")
+json.dump(table, open(dest, "w"), indent=1)
 PY

@@ -79,9 +79,11 @@ TOY_DEFAULTS = dict(num_envs=64, batch_size=256, updates_per_iteration=16, repla
 
 
 class Logger:
-    def __init__(self, out: str, seeds: list[int], total: int, start_steps: int, use_tqdm: bool):
+    def __init__(self, out: str, seeds: list[int], total: int, start_steps: int, use_tqdm: bool,
+                 wall_offset_s: float = 0.0):
         os.makedirs(out, exist_ok=True)
         self.seeds = seeds
+        self.wall_offset_s = wall_offset_s  # wall-clock of earlier invocations of a resumed run
         path = os.path.join(out, "metrics.csv")
         new = not os.path.exists(path)
         self.csv_fh = open(path, "a", newline="")
@@ -125,7 +127,7 @@ class Logger:
                     self.tb[i].add_scalar(key, x, step)
         self.csv_fh.flush()
         if any(k.startswith("eval/") for k in metrics):
-            rec = {"env_steps": step, "wall_s": wall,
+            rec = {"env_steps": step, "wall_s": wall, "wall_s_cumulative": wall + self.wall_offset_s,
                    "per_seed": {k: np.asarray(v).reshape(-1).tolist() for k, v in metrics.items()}}
             self.evals_fh.write(json.dumps(rec) + "\n")
             self.evals_fh.flush()
@@ -335,7 +337,17 @@ def describe(trainer, kind: str, sharded: bool) -> None:
 # ------------------------------------------------------------------------------------------------
 
 
-def write_summary(out, res, trainer, spec, configs, start_steps, env_build_s, restored_cfgs, overrides) -> dict:
+def prior_wallclock_s(out: str) -> float:
+    """Wall-clock (incl. compile) of the earlier invocations of a resumed run, from its summary.json."""
+    path = os.path.join(out, "summary.json")
+    if not os.path.exists(path):
+        return 0.0
+    s = json.load(open(path))
+    return float(s.get("wallclock_cumulative_s", s.get("wallclock_s", 0.0)))
+
+
+def write_summary(out, res, trainer, spec, configs, start_steps, env_build_s, restored_cfgs, overrides,
+                  wall_offset_s=0.0) -> dict:
     pcfg, seeds = trainer.pcfg, trainer.seeds()
     evals = read_evals(out)
     final = res.evals[-1][1] if res.evals else None
@@ -349,6 +361,7 @@ def write_summary(out, res, trainer, spec, configs, start_steps, env_build_s, re
         "env_steps_per_seed": res.env_steps,
         "total_env_steps_per_seed": pcfg.total_env_steps,
         "wallclock_s": time.perf_counter() - _T_START,
+        "wallclock_cumulative_s": time.perf_counter() - _T_START + wall_offset_s,  # over resumed invocations
         "compile_s": res.compile_s,
         "compile_breakdown_s": dict(trainer.compile_s),
         "env_build_s": env_build_s,
@@ -408,8 +421,9 @@ def main(argv=None):
 
     seeds = trainer.seeds()
     start_steps = 0 if state is None else trainer.env_steps(state)
-    logger = (Logger(out, seeds, trainer.pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm)
-              if main_process else None)
+    wall_offset_s = prior_wallclock_s(out) if state is not None else 0.0
+    logger = (Logger(out, seeds, trainer.pcfg.total_env_steps, start_steps, use_tqdm=not args.no_tqdm,
+                     wall_offset_s=wall_offset_s) if main_process else None)
     configs = ckpt.configs_of(trainer, spec)
 
     def checkpoint_fn(st, steps):
@@ -429,7 +443,7 @@ def main(argv=None):
     if not main_process:
         return None
     return write_summary(out, res, trainer, spec, configs, start_steps, env_build_s, restored_cfgs,
-                         applied if restored_cfgs is None else mutable)
+                         applied if restored_cfgs is None else mutable, wall_offset_s=wall_offset_s)
 
 
 if __name__ == "__main__":
