@@ -97,7 +97,9 @@ Q_PART = slice(0, NUM_JOINTS)
 V_PART = slice(NUM_JOINTS, 2 * NUM_JOINTS)
 
 _REWARD_NORMS = ("l1", "l2")
-_PER_JOINT_FIELDS = ("q_lower", "q_upper", "qd_limit", "qdd_limit", "err_q_scale", "err_v_scale", "a_max_scale_q")
+_PER_JOINT_FIELDS = ("q_lower", "q_upper", "qd_limit", "qdd_limit", "err_q_scale", "err_v_scale", "a_max_scale_q",
+                     "base_kp", "base_ki")
+_BROADCAST_FIELDS = ("base_kp", "base_ki")  # a single number means the same value on every joint
 _BOOL_FIELDS = ("use_filter", "include_delta", "include_history", "correct_velocity")
 _STR_FIELDS = ("reward_norm",)
 
@@ -152,6 +154,12 @@ class MDPConfig:
     a_max_scale_q: tuple[float, ...] = (1.0,) * NUM_JOINTS
     # factor on err_q_scale / err_v_scale, so that Δp_o does not saturate under a payload.
     err_scale_mult: float = 1.0
+    # Residual option: a PI law on Δq (gains per joint, `pi_law_step`) runs inside the action path
+    # and the policy's correction, scaled by residual_scale, is added to it; the sum keeps the
+    # ±a_max bound. Zero gains (the paper): no base law.
+    base_kp: tuple[float, ...] = (0.0,) * NUM_JOINTS
+    base_ki: tuple[float, ...] = (0.0,) * NUM_JOINTS
+    residual_scale: float = 1.0
 
     def __post_init__(self):
         # Coerce (lists from JSON, numpy arrays) to hashable tuples of floats / floats.
@@ -160,6 +168,8 @@ class MDPConfig:
             if f.name in _PER_JOINT_FIELDS:
                 try:
                     v = _joint_tuple(v)
+                    if f.name in _BROADCAST_FIELDS and len(v) == 1:
+                        v = v * NUM_JOINTS
                 except (TypeError, ValueError) as e:
                     raise TypeError(f"MDPConfig.{f.name} must be a sequence of numbers, got {v!r}") from e
             elif f.name in _BOOL_FIELDS:
@@ -192,7 +202,12 @@ class MDPConfig:
                 bad = [j for j, x in enumerate(getattr(self, name)) if not x > 0]
                 if bad:
                     errs.append(f"{name} must be > 0 for every joint; violated at joints {bad}")
-        for name in ("dt", "a_max_factor", "filter_cutoff_hz", "obs_clip", "l_q", "l_v", "err_scale_mult"):
+        for name in ("base_kp", "base_ki"):
+            bad = [j for j, x in enumerate(getattr(self, name)) if not x >= 0]
+            if bad:
+                errs.append(f"{name} must be >= 0 for every joint; violated at joints {bad}")
+        for name in ("dt", "a_max_factor", "filter_cutoff_hz", "obs_clip", "l_q", "l_v", "err_scale_mult",
+                     "residual_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 errs.append(f"{name} must be a finite number > 0, got {v}")
@@ -259,7 +274,26 @@ class MDPConfig:
 # ----------------------------------------------------------------------------------------------
 
 
-OPTION_FIELDS = ("correct_velocity", "a_max_scale_q", "err_scale_mult")
+OPTION_FIELDS = ("correct_velocity", "a_max_scale_q", "err_scale_mult", "base_kp", "base_ki", "residual_scale")
+
+
+def has_base_law(cfg: MDPConfig) -> bool:
+    """Whether the residual option's PI base law is on (some base gain > 0)."""
+    return any(cfg.base_kp) or any(cfg.base_ki)
+
+
+def pi_integral_bound(ki, a_max_q):
+    """Per-joint clamp of the PI integral: a_max,q / k_i (inf where k_i = 0)."""
+    ki, a_max_q = jnp.asarray(ki), jnp.asarray(a_max_q)
+    return jnp.where(ki > 0, a_max_q / jnp.where(ki > 0, ki, 1.0), jnp.inf)
+
+
+def pi_law_step(kp, ki, integral, dq, a_max_q):
+    """One step of the PI law on the position error (srcp_jax/pi_law.py explains it):
+    I(t) = clip(I(t-1) + Δq(t), ±a_max,q / k_i), a_q(t) = -k_p Δq(t) - k_i I(t); all (7,)."""
+    b = pi_integral_bound(ki, a_max_q)
+    integral = jnp.clip(integral + dq, -b, b)
+    return integral, -kp * dq - ki * integral
 
 
 def action_dim(cfg: MDPConfig) -> int:
@@ -384,14 +418,16 @@ class ControlCarry:
     y: jnp.ndarray  # (14,) filter output = the correction applied at the last step
     qf_prev: jnp.ndarray  # (7,) last corrected reference position
     qdf_prev: jnp.ndarray  # (7,) last corrected reference velocity
+    integral: jnp.ndarray  # (7,) the base law's error sum I(t-1) (stays 0 without a base law)
 
 
 def carry_init(cfg: MDPConfig, q_r0: jnp.ndarray, qd_r0: jnp.ndarray) -> ControlCarry:
-    """Episode start: zero filter state; the previous corrected point is the reference start
-    p_r(0) (clipped to the limits so the clipping invariant holds from the first step)."""
+    """Episode start: zero filter state and base-law integral; the previous corrected point is
+    the reference start p_r(0) (clipped to the limits so the clipping invariant holds from the
+    first step)."""
     q0 = jnp.clip(_f(q_r0), _f(cfg.q_lower), _f(cfg.q_upper))
     v0 = jnp.clip(_f(qd_r0), -_f(cfg.qd_limit), _f(cfg.qd_limit))
-    return ControlCarry(y=filter_init(cfg), qf_prev=q0, qdf_prev=v0)
+    return ControlCarry(y=filter_init(cfg), qf_prev=q0, qdf_prev=v0, integral=jnp.zeros_like(q0))
 
 
 def apply_action(
@@ -400,16 +436,30 @@ def apply_action(
     u: jnp.ndarray,
     q_r_next: jnp.ndarray,
     qd_r_next: jnp.ndarray,
+    dq: jnp.ndarray | None = None,
 ) -> tuple[ControlCarry, jnp.ndarray, jnp.ndarray, jnp.ndarray, dict[str, jnp.ndarray]]:
     """scale -> filter -> correct. Returns (carry, q_f, q̇_f, a_applied, info); a_applied is the
     filtered, rescaled correction (what enters the state's a(t-1)); info is
-    `correct_reference`'s plus `nan_action` (scalar bool: u contained NaN)."""
+    `correct_reference`'s plus `nan_action` (scalar bool: u contained NaN).
+
+    dq (7,): the observed position error q_o(t) - q_r(t), needed only by the residual option's
+    base law: then x_q = clip(a_base + residual_scale · (2u - 1) a_max, ±a_max) enters the filter,
+    so u = 0.5 is exactly the PI law of srcp_jax/pi_law.py."""
     u_clean, had_nan = sanitize(expand_action(cfg, u))
     x = scale_action(cfg, u_clean)
+    if cfg.residual_scale != 1.0:
+        x = x * cfg.residual_scale
+    integral = carry.integral
+    if has_base_law(cfg):
+        if dq is None:
+            raise ValueError("apply_action: the MDPConfig has a base law (base_kp / base_ki > 0); pass dq")
+        am_q = a_max(cfg)[Q_PART]
+        integral, a_base = pi_law_step(_f(cfg.base_kp), _f(cfg.base_ki), integral, _f(dq), am_q)
+        x = x.at[Q_PART].set(jnp.clip(a_base + x[Q_PART], -am_q, am_q))
     y = filter_step(cfg, carry.y, x)
     q_f, qd_f, info = correct_reference(cfg, q_r_next, qd_r_next, y, carry.qf_prev, carry.qdf_prev)
     info = dict(info, nan_action=had_nan)
-    return ControlCarry(y=y, qf_prev=q_f, qdf_prev=qd_f), q_f, qd_f, y, info
+    return ControlCarry(y=y, qf_prev=q_f, qdf_prev=qd_f, integral=integral), q_f, qd_f, y, info
 
 
 # ----------------------------------------------------------------------------------------------

@@ -57,17 +57,9 @@ def gains_array(g, name: str = "gain") -> np.ndarray:
     return v
 
 
-def integral_bound(ki, a_max_q):
-    """Per-joint clamp of I: a_max,q / k_i (inf where k_i = 0)."""
-    ki, a_max_q = jnp.asarray(ki), jnp.asarray(a_max_q)
-    return jnp.where(ki > 0, a_max_q / jnp.where(ki > 0, ki, 1.0), jnp.inf)
-
-
-def pi_step(kp, ki, integral, dq, a_max_q):
-    """One step of the law: (I(t), a_q(t)) from I(t-1) and Δq(t); all (7,) (gains may be scalars)."""
-    b = integral_bound(ki, a_max_q)
-    integral = jnp.clip(integral + dq, -b, b)
-    return integral, -kp * dq - ki * integral
+# The law itself lives in the MDP, which also runs it as the residual option's base law.
+integral_bound = mdp.pi_integral_bound
+pi_step = mdp.pi_law_step
 
 
 def correction_to_u(a_q, a_max):
@@ -108,6 +100,8 @@ def make_pi_step(mdp_cfg: mdp.MDPConfig):
     its own besides the action bound. packed (182,) float32 per `PACK`: the state s(t), u, the
     point (q_f, q̇_f) to command for t+1, the applied correction, I(t-1), I(t), Δq(t) and the
     q correction a_q(t) before the bound. Gains are traced (7,) arrays: one compile for all gains."""
+    if mdp.has_base_law(mdp_cfg):
+        raise ValueError("the PI baseline runs on an MDPConfig without a base law (base_kp = base_ki = 0)")
     am = mdp.a_max(mdp_cfg)
 
     @jax.jit

@@ -74,7 +74,8 @@ def make_policy_step(sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig, determinist
         r, rm = mdp.reward(mdp_cfg, p_o[:7], p_o[7:], p_r_t[:7], p_r_t[7:], a_prev)
         obs = mdp.make_obs(mdp_cfg, hist, p_r_t, p_r1, p_r2)
         u = sac.act(actor_params, obs, jax.random.fold_in(key, t), deterministic=deterministic, cfg=sac_cfg)
-        carry, q_f, qd_f, a_applied, info = mdp.apply_action(mdp_cfg, carry, u, p_r1[:7], p_r1[7:])
+        carry, q_f, qd_f, a_applied, info = mdp.apply_action(mdp_cfg, carry, u, p_r1[:7], p_r1[7:],
+                                                             p_o[:7] - p_r_t[:7])
         clipped = jnp.mean(jnp.concatenate([info["clipped_q"], info["clipped_v"]]).astype(jnp.float32))
         packed = jnp.concatenate([obs, mdp.expand_action(mdp_cfg, u), q_f, qd_f, a_applied, jnp.stack([r, clipped, rm["e_q"], rm["e_v"]])])
         return hist, carry, a_applied, packed.astype(jnp.float32)

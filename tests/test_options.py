@@ -57,6 +57,63 @@ def test_per_joint_bound_and_error_scale_factors():
         mdp.MDPConfig(a_max_scale_q=(1, 1, 1, 1, 1, 1, -1))
 
 
+def test_residual_option_adds_a_pi_base_law_inside_the_bound():
+    cfg = mdp.MDPConfig(base_kp=0.4, base_ki=0.3, correct_velocity=False)
+    assert cfg.base_kp == (0.4,) * 7 and mdp.has_base_law(cfg) and not mdp.has_base_law(mdp.MDPConfig())
+    alpha, am = mdp.filter_alpha(cfg), np.asarray(mdp.a_max(cfg))
+    carry = mdp.carry_init(cfg, jnp.zeros(7), jnp.zeros(7))
+    dq = jnp.full(7, 0.01)
+    # u = 0.5 (no residual): I = 0.01, a_base = -0.4 * 0.01 - 0.3 * 0.01 = -0.007, y = α (-0.007)
+    carry1, _, _, y, _ = mdp.apply_action(cfg, carry, jnp.full(7, 0.5), jnp.zeros(7), jnp.zeros(7), dq)
+    np.testing.assert_allclose(carry1.integral, 0.01, rtol=1e-6)
+    np.testing.assert_allclose(y[:7], alpha * -0.007, rtol=1e-5)
+    # second step, same error: I = 0.02, a_base = -0.004 - 0.006 = -0.010; residual u = 0.75 adds a_max / 2
+    _, _, _, y2, _ = mdp.apply_action(cfg, carry1, jnp.full(7, 0.75), jnp.zeros(7), jnp.zeros(7), dq)
+    x2 = np.clip(-0.010 + 0.5 * am[:7], -am[:7], am[:7])
+    np.testing.assert_allclose(y2[:7], y[:7] + alpha * (x2 - y[:7]), rtol=1e-5)
+    # the sum keeps the bound: u = 0 with a large error saturates at -a_max
+    _, _, _, y3, _ = mdp.apply_action(cfg, carry, jnp.zeros(7), jnp.zeros(7), jnp.zeros(7), jnp.full(7, 1.0))
+    np.testing.assert_allclose(y3[:7], alpha * -am[:7], rtol=1e-5)
+    # residual_scale shrinks the policy's part only
+    half = mdp.MDPConfig(base_kp=0.4, base_ki=0.3, correct_velocity=False, residual_scale=0.5)
+    _, _, _, y4, _ = mdp.apply_action(half, carry, jnp.ones(7), jnp.zeros(7), jnp.zeros(7), dq)
+    np.testing.assert_allclose(y4[:7], alpha * (-0.007 + 0.5 * am[:7]), rtol=1e-5)
+    with pytest.raises(ValueError, match="pass dq"):
+        mdp.apply_action(cfg, carry, jnp.full(7, 0.5), jnp.zeros(7), jnp.zeros(7))
+    with pytest.raises(ValueError, match="base_ki"):
+        mdp.MDPConfig(base_ki=-0.1)
+    assert mdp.MDPConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_residual_policy_at_zero_correction_is_the_pi_baseline():
+    """With a raw action of 0.5 the residual option's action path commands, on a plant with a
+    constant sag, exactly what the PI baseline's path commands."""
+    from srcp_jax import pi_law
+
+    kp, ki = 0.4, 0.3
+    cfg = mdp.MDPConfig(base_kp=kp, base_ki=ki)
+    paper = mdp.MDPConfig()
+    T = 40
+    q_ref = jnp.asarray(np.linspace(0, 0.2, T)[:, None] * np.ones((1, 7)), jnp.float32)
+    qd_ref = jnp.zeros((T, 7), jnp.float32)
+    carry_r, carry_p = mdp.carry_init(cfg, q_ref[0], qd_ref[0]), mdp.carry_init(paper, q_ref[0], qd_ref[0])
+    integral = jnp.zeros(7)
+    q_cmd = q_ref[0]
+    am = mdp.a_max(paper)
+    for t in range(T - 1):
+        p_o = jnp.concatenate([q_cmd - 0.02, jnp.zeros(7)])  # the plant reads the command minus a sag
+        p_r_t, p_r1, _ = mdp.reference_window(q_ref, qd_ref, jnp.int32(T), jnp.int32(t))
+        carry_r, q_r_f, _, _, _ = mdp.apply_action(cfg, carry_r, jnp.full(14, 0.5), p_r1[:7], p_r1[7:],
+                                                   p_o[:7] - p_r_t[:7])
+        integral, a_q = pi_law.pi_step(kp, ki, integral, p_o[:7] - p_r_t[:7], am[:7])
+        carry_p, q_p_f, _, _, _ = mdp.apply_action(paper, carry_p, pi_law.correction_to_u(a_q, am), p_r1[:7], p_r1[7:])
+        np.testing.assert_allclose(q_r_f, q_p_f, atol=1e-6)
+        q_cmd = q_r_f
+    assert float(jnp.max(jnp.abs(carry_r.y[:7]))) > 0.01  # the integral built up a real correction
+    with pytest.raises(ValueError, match="without a base law"):
+        pi_law.make_pi_step(cfg)
+
+
 @pytest.mark.slow
 def test_policy_step_of_a_position_only_agent():
     from srcp_jax import policy

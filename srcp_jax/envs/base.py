@@ -135,8 +135,9 @@ class BankEnv:
     def step(self, state: EnvState, u: jax.Array) -> Any:
         cfg = self.mdp_cfg
         t = state.t
-        _, p_r1, _ = self._ref(state.traj, t)
-        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:])
+        p_r_t, p_r1, _ = self._ref(state.traj, t)
+        dq = state.hist.p_o[2, :7] - p_r_t[:7]  # the reading at t minus the reference at t
+        carry, q_f, qd_f, a_applied, info = mdp.apply_action(cfg, state.carry, u, p_r1[:7], p_r1[7:], dq)
         ph = self.step_physics(state, q_f, qd_f)
         hist, obs, r, terminal, truncated, metrics = mdp.post_physics(
             cfg, state.hist, t, self.bank_q[state.traj], self.bank_qd[state.traj], self.bank_len[state.traj],
