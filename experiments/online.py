@@ -240,7 +240,8 @@ def main(argv=None):
         raise
 
 
-def _main(ap, args):
+def check_args(ap, args) -> Faults:
+    """Flag combinations and values (argparse errors, one line each); returns the parsed faults."""
     if args.episodes <= 0:
         ap.error(f"--episodes must be positive, got {args.episodes}")
     if not np.isfinite(args.payload) or args.payload < 0:
@@ -267,10 +268,13 @@ def _main(ap, args):
     if args.train_trajectories <= 0:
         ap.error("--train-trajectories must be positive")
     try:
-        faults = parse_faults(args.faults)
+        return parse_faults(args.faults)
     except ValueError as e:
         ap.error(str(e))
 
+
+def configs_from_args(ap, args):
+    """(OnlineConfig, SACConfig, MDPConfig, applied overrides) of a fresh run from the flags."""
     try:
         ocfg = online.OnlineConfig(episodes=args.episodes, seed=args.seed, timing=args.timing,
                                    eval_every=args.eval_every, eval_trajectories=args.eval_trajectories)
@@ -281,8 +285,11 @@ def _main(ap, args):
     ocfg, sac_cfg, mdp_cfg = cfgs["online"], cfgs["sac"], cfgs["mdp"]
     if not any(o.split("=", 1)[0].strip() in ("sac.action_size", "action_size") for o in args.override):
         sac_cfg = dataclasses.replace(sac_cfg, action_size=mdp.action_dim(mdp_cfg))  # 7 without velocity corrections
+    return ocfg, sac_cfg, mdp_cfg, applied
 
-    # the robot, the checkpoints and the trajectory sets are checked before the run directory exists
+
+def make_robot(args, faults):
+    """(robot, its description for the run's info) for --robot real / physics / learned."""
     if args.robot == "real":
         def make_real(kg, k=0):  # reset k of a random-payload run: its own noise stream
             return RealRobot(hidden_seed=args.hidden_seed, payload_kg=kg, faults=faults,
@@ -313,7 +320,12 @@ def _main(ap, args):
             fail(f"--learned-model {args.learned_model}: {e}")
         robot = online.LearnedRobot(model)
         robot_info = {"kind": "learned", "model": args.learned_model}
+    return robot, robot_info
 
+
+def initial_agent(ap, args, sac_cfg, mdp_cfg, applied):
+    """(agent or None for a random init / a resume, MDPConfig, info) after checking a resume's
+    checkpoint or loading --init-checkpoint."""
     resuming = args.resume and os.path.isfile(os.path.join(args.run_dir, "ckpt", "latest"))
     if resuming:
         resume_checkpoint(os.path.join(args.run_dir, "ckpt"))
@@ -328,7 +340,10 @@ def _main(ap, args):
         except Exception as e:  # noqa: BLE001 (missing, damaged or foreign directory: one line, no traceback)
             fail(f"cannot load --init-checkpoint {args.init_checkpoint}: {e}")
         mdp_cfg = ck_mdp
+    return agent, mdp_cfg, info
 
+
+def trajectory_sets(ap, args, ocfg):
     train_set = trj.standard_set("train", n=args.train_trajectories, cache_dir=args.cache_dir, run=args.train_run)
     eval_set = trj.standard_set("validation", n=max(ocfg.eval_trajectories, 1), cache_dir=args.cache_dir)
     if args.max_train_length is not None:
@@ -336,7 +351,16 @@ def _main(ap, args):
         if keep.size == 0:
             ap.error(f"--max-train-length {args.max_train_length}: no training trajectory is that short")
         train_set = train_set.subset(keep)
+    return train_set, eval_set
 
+
+def _main(ap, args):
+    faults = check_args(ap, args)
+    ocfg, sac_cfg, mdp_cfg, applied = configs_from_args(ap, args)
+    # the robot, the checkpoints and the trajectory sets are checked before the run directory exists
+    robot, robot_info = make_robot(args, faults)
+    agent, mdp_cfg, info = initial_agent(ap, args, sac_cfg, mdp_cfg, applied)
+    train_set, eval_set = trajectory_sets(ap, args, ocfg)
     os.makedirs(args.run_dir, exist_ok=True)
     info.update(robot=robot_info, train_trajectories=args.train_trajectories, train_run=args.train_run)
     try:
@@ -348,7 +372,13 @@ def _main(ap, args):
     print(f"online: {args.robot} robot, init {info.get('init')}, {'resumed at episode ' + str(st.episode) if trainer.resumed else 'fresh'}; "
           f"{ocfg.episodes} episodes, utd {ocfg.utd}, batch {st.ocfg.batch_size}, lr period {st.sac_cfg.lr_period_updates} "
           f"updates, timing {ocfg.timing}; run dir {args.run_dir}", flush=True)
+    st, train_wall = train_with_progress(args, trainer, ocfg)
+    write_run_summary(args, st, train_wall)
 
+
+def train_with_progress(args, trainer, ocfg):
+    """Run the loop with a progress bar (or a line every 10 episodes) and the CSV log."""
+    st = trainer.state
     log = CSVLog(args.run_dir)
     bar = None
     if not args.no_tqdm:
@@ -381,7 +411,11 @@ def _main(ap, args):
     if bar is not None:
         bar.close()
     log.close()
+    return st, train_wall
 
+
+def write_run_summary(args, st, train_wall):
+    """<run dir>/summary.json: counts, times, time to 2x, the learning curve, evals, provenance."""
     rows = read_metrics(args.run_dir)
     errs = [float(r["sum_error_1e-2rad"]) for r in rows]
     base = args.baseline_sum_error if args.baseline_sum_error is not None else baseline_sum_error()

@@ -330,9 +330,9 @@ def ilc_label(entry: dict) -> str:
     return f"ILC (privileged: practises on the test trajectory; {entry.get('n_trajectories', '?')} test trajectories)"
 
 
-def main(argv=None):
-    ap = build_parser()
-    args = ap.parse_args(argv)
+def resolve_config(ap, args):
+    """The preset with the command line's values, checked: (cfg, methods, mjx_seed_index, model_ckpt,
+    pi_cols); pi_cols is a list of (tag, label, gains) for the PI columns."""
     cfg = dict(PRESETS[args.preset])
     for k in cfg:
         v = getattr(args, k, None)
@@ -366,7 +366,7 @@ def main(argv=None):
         if not os.path.isfile(os.path.join(ROOT, model_ckpt, "latest")):
             ap.error(f"--model {args.model}: no shipped policy there (expected {model_ckpt}/latest; see models/)")
         model_ckpt = os.path.join(ROOT, model_ckpt)
-    pi_cols = []  # (tag, label, gains)
+    pi_cols = []
     for path in (PI_JSONS if args.pi_json is None else [p for p in args.pi_json if p != "none"]):
         try:
             with open(os.path.join(ROOT, path)) as fh:
@@ -383,69 +383,93 @@ def main(argv=None):
               "ft_episodes"):
         if int(cfg[k]) <= 0:
             ap.error(f"--{k.replace('_', '-')} must be positive, got {cfg[k]}")
-    # The commit of the tree as this command found it: the pipeline's own writes (e.g. into a tracked
-    # --out) must not stamp its outputs, or those of the steps it starts, '-dirty'.
-    commit = provenance.git_commit()
-    child_env = {} if os.environ.get("SRCP_GIT_COMMIT") or commit == "unknown" else {"SRCP_GIT_COMMIT": commit}
-    work = os.path.abspath(args.runs_dir or os.path.join(ROOT, "runs", f"reproduction_{args.preset}"))
-    out = os.path.abspath(args.out or os.path.join(work, "results"))
-    os.makedirs(os.path.join(out, "eval"), exist_ok=True)
-    for d in ("logs", "runs"):
-        os.makedirs(os.path.join(work, d), exist_ok=True)
-    ledger = Ledger(out)
-    reused_msgs = []
-    bar = None
-    if not args.no_tqdm:
-        try:
-            from tqdm import tqdm
+    return cfg, methods, mjx_seed_index, model_ckpt, pi_cols
 
-            bar = tqdm(total=4, desc="reproduction", unit="stage")
-        except ImportError:
-            pass
 
-    def stage(msg):
+def _run_summary(rd):
+    try:
+        with open(os.path.join(rd, "summary.json")) as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
+class Pipeline:
+    """One invocation: where it writes, what it reused, its progress output; one method per step."""
+
+    def __init__(self, args, cfg, methods, mjx_seed_index, model_ckpt, pi_cols):
+        self.args, self.cfg, self.methods = args, cfg, methods
+        self.mjx_seed_index, self.model_ckpt, self.pi_cols = mjx_seed_index, model_ckpt, pi_cols
+        # The commit of the tree as this command found it: the pipeline's own writes (e.g. into a
+        # tracked --out) must not stamp its outputs, or those of the steps it starts, '-dirty'.
+        self.commit = provenance.git_commit()
+        self.child_env = ({} if os.environ.get("SRCP_GIT_COMMIT") or self.commit == "unknown"
+                          else {"SRCP_GIT_COMMIT": self.commit})
+        self.work = os.path.abspath(args.runs_dir or os.path.join(ROOT, "runs", f"reproduction_{args.preset}"))
+        self.out = os.path.abspath(args.out or os.path.join(self.work, "results"))
+        os.makedirs(os.path.join(self.out, "eval"), exist_ok=True)
+        for d in ("logs", "runs"):
+            os.makedirs(os.path.join(self.work, d), exist_ok=True)
+        self.ledger = Ledger(self.out)
+        self.reused_msgs = []
+        self.n_episodes = {m: cfg["ft_episodes"] if m == "shipped_ft" else cfg["episodes"] for m in methods}
+        self.bar = None
+        if not args.no_tqdm:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=4, desc="reproduction", unit="stage")
+            except ImportError:
+                pass
+        self.stage(f"results to {self.out}, runs to {self.work} (steps finished there by an earlier invocation "
+                   "are reused)")
+        from srcp_jax.training import run_log  # noqa: PLC0415
+
+        self.progress = run_log.RunProgress(self.stage, args.progress_every, root=ROOT)
+
+    def stage(self, msg):
+        bar = self.bar
         (bar.write if bar else print)(f"[{time.perf_counter() - _T0:6.0f} s] {msg}", **({} if bar else {"flush": True}))
 
-    def reuse(step, what, seconds=None):
-        ledger.reused(step, seconds)
-        reused_msgs.append(what)
-        stage(f"reusing {what}")
+    def reuse(self, step, what, seconds=None):
+        self.ledger.reused(step, seconds)
+        self.reused_msgs.append(what)
+        self.stage(f"reusing {what}")
 
-    stage(f"results to {out}, runs to {work} (steps finished there by an earlier invocation are reused)")
-    from srcp_jax.training import run_log  # noqa: PLC0415
+    def step_done(self):
+        if self.bar:
+            self.bar.update(1)
 
-    progress = run_log.RunProgress(stage, args.progress_every, root=ROOT)
+    def run_dir(self, m, s):
+        return os.path.join(self.work, "runs", f"{m}_s{s}")
 
-    def _run_summary(rd):
-        try:
-            with open(os.path.join(rd, "summary.json")) as fh:
-                return json.load(fh)
-        except (OSError, ValueError):
-            return None
-
-    # ---- 1. informed initialisation ---------------------------------------------------------------
-    ii_ckpts, ii_runs = {}, []
-    if "informed" in methods:
+    # ---- 1. informed initialisation -----------------------------------------------------------------
+    def informed_init(self):
+        """(checkpoint per seed, run dirs) of the informed initialisation (method 'informed')."""
+        args, cfg, work, ledger = self.args, self.cfg, self.work, self.ledger
+        ii_ckpts, ii_runs = {}, []
+        if "informed" not in self.methods:
+            return ii_ckpts, ii_runs
         model = args.coarse_sim
         if model is None and args.informed_checkpoint is None:
             data = os.path.join(work, "data", "real_h0_p0.npz")
             model = os.path.join(work, "models", "coarse_sim")
             if not os.path.exists(data):
-                stage(f"recording {cfg['record_n']} real-robot trajectories for the coarse simulator")
+                self.stage(f"recording {cfg['record_n']} real-robot trajectories for the coarse simulator")
                 ledger.ran("record_s", _run(["experiments/record_dynamics_data.py", "--n", str(cfg["record_n"]),
                                              "--hidden-seed", str(args.hidden_seed), "--out", data,
                                              "--cache-dir", args.cache_dir],
-                                            os.path.join(work, "logs", "record.log"), "recording", child_env))
+                                            os.path.join(work, "logs", "record.log"), "recording", self.child_env))
             else:
-                reuse("record_s", f"the recorded real-robot data {data}")
+                self.reuse("record_s", f"the recorded real-robot data {data}")
             if not os.path.exists(os.path.join(model, "config.json")):
-                stage("fitting the neural coarse simulator")
+                self.stage("fitting the neural coarse simulator")
                 ledger.ran("fit_s", _run(["experiments/fit_dynamics.py", "--data", data, "--model-out", model,
-                                          "--out", os.path.join(out, "coarse_sim_neural.json"),
+                                          "--out", os.path.join(self.out, "coarse_sim_neural.json"),
                                           "--max-epochs", str(cfg["fit_epochs"])],
-                                         os.path.join(work, "logs", "fit.log"), "coarse-simulator fit", child_env))
+                                         os.path.join(work, "logs", "fit.log"), "coarse-simulator fit", self.child_env))
             else:
-                reuse("fit_s", f"the fitted coarse simulator {model}")
+                self.reuse("fit_s", f"the fitted coarse simulator {model}")
         for s in range(cfg["seeds"]):
             if args.informed_checkpoint:
                 ii_ckpts[s] = args.informed_checkpoint
@@ -455,140 +479,142 @@ def main(argv=None):
             ii_ckpts[s] = os.path.join(rd, "ckpt")
             done = _run_summary(rd)
             if done is not None and done.get("episodes", 0) >= cfg["ii_episodes"]:
-                reuse(f"informed_init_s{s}_s", f"the informed-init run {rd} ({done['episodes']} episodes)",
-                      done.get("wallclock_s"))
+                self.reuse(f"informed_init_s{s}_s", f"the informed-init run {rd} ({done['episodes']} episodes)",
+                           done.get("wallclock_s"))
                 continue
-            stage(f"informed initialisation in the learned simulator, seed {s} ({cfg['ii_episodes']} episodes)")
+            self.stage(f"informed initialisation in the learned simulator, seed {s} ({cfg['ii_episodes']} episodes)")
             log = os.path.join(work, "logs", f"informed_init_s{s}.log")
-            ledger.ran(f"informed_init_s{s}_s", progress.run(
+            ledger.ran(f"informed_init_s{s}_s", self.progress.run(
                 f"informed_init_s{s}", rd, cfg["ii_episodes"],
                 ["experiments/online.py", "--robot", "learned", "--learned-model", model, "--episodes",
                  str(cfg["ii_episodes"]), "--seed", str(s), "--eval-every", "0", "--run-dir", rd, "--resume",
-                 "--no-tqdm", "--cache-dir", args.cache_dir], log, "informed initialisation", child_env))
-    if bar:
-        bar.update(1)
+                 "--no-tqdm", "--cache-dir", args.cache_dir], log, "informed initialisation", self.child_env))
+        return ii_ckpts, ii_runs
 
-    # ---- 2. online fine-tuning on the real robot --------------------------------------------------
-    jobs = []
-    n_episodes = {m: cfg["ft_episodes"] if m == "shipped_ft" else cfg["episodes"] for m in methods}
-    for m in methods:
-        if m not in TRAINED:
-            continue
-        for s in range(cfg["seeds"]):
-            rd = os.path.join(work, "runs", f"{m}_s{s}")
-            cmd = ["experiments/online.py", "--episodes", str(n_episodes[m]), "--seed", str(s),
-                   "--hidden-seed", str(args.hidden_seed), "--eval-every", str(cfg["eval_every"]),
-                   "--eval-trajectories", str(cfg["eval_trajectories"]), "--run-dir", rd, "--resume", "--no-tqdm",
-                   "--cache-dir", args.cache_dir] + list(args.online_arg)
-            if m == "informed":
-                cmd += ["--init", "checkpoint", "--init-checkpoint", ii_ckpts[s]]
-            elif m == "mjx":
-                cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
-                        "--init-seed-index", str(mjx_seed_index[s])]
-            elif m == "shipped_ft":
-                cmd += ["--init", "checkpoint", "--init-checkpoint", model_ckpt]
-            done = _run_summary(rd)
-            if done is not None and done.get("episodes", 0) >= n_episodes[m]:
-                reuse(f"online_{m}_s{s}_s", f"the finished online run {rd} ({done['episodes']} episodes)",
-                      done.get("wallclock_s"))
-            else:
-                jobs.append((m, s, rd, cmd, os.path.join(work, "logs", f"online_{m}_s{s}.log")))
-    stage(f"online fine-tuning: {len(jobs)} runs ({', '.join(f'{m}: {n_episodes[m]}' for m in methods if m in TRAINED)} "
-          f"trajectories each), {cfg['jobs']} in parallel"
-          + (f"; progress every {args.progress_every:g} s, logs in {os.path.join(work, 'logs')}" if jobs else ""))
-    with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as pool:
-        futs = {pool.submit(progress.run, f"{m}_s{s}", rd, n_episodes[m], cmd, log, f"online {m} seed {s}",
-                            child_env): (m, s) for m, s, rd, cmd, log in jobs}
-        for f in cf.as_completed(futs):
-            m, s = futs[f]
-            ledger.ran(f"online_{m}_s{s}_s", f.result())
-            stage(f"online {m} seed {s} done in {ledger.steps[f'online_{m}_s{s}_s']:.0f} s")
-    progress.close()
-    if bar:
-        bar.update(1)
+    # ---- 2. online fine-tuning on the real robot ------------------------------------------------
+    def online_command(self, m, s, ii_ckpts):
+        args, cfg = self.args, self.cfg
+        cmd = ["experiments/online.py", "--episodes", str(self.n_episodes[m]), "--seed", str(s),
+               "--hidden-seed", str(args.hidden_seed), "--eval-every", str(cfg["eval_every"]),
+               "--eval-trajectories", str(cfg["eval_trajectories"]), "--run-dir", self.run_dir(m, s), "--resume",
+               "--no-tqdm", "--cache-dir", args.cache_dir] + list(args.online_arg)
+        if m == "informed":
+            cmd += ["--init", "checkpoint", "--init-checkpoint", ii_ckpts[s]]
+        elif m == "mjx":
+            cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
+                    "--init-seed-index", str(self.mjx_seed_index[s])]
+        elif m == "shipped_ft":
+            cmd += ["--init", "checkpoint", "--init-checkpoint", self.model_ckpt]
+        return cmd
+
+    def online(self, ii_ckpts):
+        cfg, n_episodes = self.cfg, self.n_episodes
+        jobs = []
+        for m in self.methods:
+            if m not in TRAINED:
+                continue
+            for s in range(cfg["seeds"]):
+                rd = self.run_dir(m, s)
+                done = _run_summary(rd)
+                if done is not None and done.get("episodes", 0) >= n_episodes[m]:
+                    self.reuse(f"online_{m}_s{s}_s", f"the finished online run {rd} ({done['episodes']} episodes)",
+                               done.get("wallclock_s"))
+                else:
+                    jobs.append((m, s, rd, self.online_command(m, s, ii_ckpts),
+                                 os.path.join(self.work, "logs", f"online_{m}_s{s}.log")))
+        trained = ", ".join(f"{m}: {n_episodes[m]}" for m in self.methods if m in TRAINED)
+        self.stage(f"online fine-tuning: {len(jobs)} runs ({trained} trajectories each), {cfg['jobs']} in parallel"
+                   + (f"; progress every {self.args.progress_every:g} s, logs in {os.path.join(self.work, 'logs')}"
+                      if jobs else ""))
+        with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as pool:
+            futs = {pool.submit(self.progress.run, f"{m}_s{s}", rd, n_episodes[m], cmd, log, f"online {m} seed {s}",
+                                self.child_env): (m, s) for m, s, rd, cmd, log in jobs}
+            for f in cf.as_completed(futs):
+                m, s = futs[f]
+                self.ledger.ran(f"online_{m}_s{s}_s", f.result())
+                self.stage(f"online {m} seed {s} done in {self.ledger.steps[f'online_{m}_s{s}_s']:.0f} s")
+        self.progress.close()
 
     # ---- 3. evaluation on the unseen test set ---------------------------------------------------
-    specs = []
-    extra = cfg.get("extra_hidden_seed")
-    hidden_seeds = [args.hidden_seed] + ([extra] if extra is not None and extra >= 0 and extra != args.hidden_seed else [])
-    for hs in hidden_seeds:
-        for p in PAYLOADS:
-            base = {"n": cfg["test_n"], "cache_dir": args.cache_dir, "hidden_seed": hs, "payload": p}
-            specs.append(dict(base, name=f"baseline_h{hs}_p{p:g}", controller="id"))
-            if hs == args.hidden_seed:
-                for kind in ("position_pd", "velocity_pd"):
-                    specs.append(dict(base, name=f"{kind}_h{hs}_p{p:g}", controller=kind))
-            for tag, _, g in pi_cols:
-                specs.append(dict(base, name=f"{tag}_h{hs}_p{p:g}", controller="id", pi=g))
-            for m in methods:
-                if m == "shipped":  # one deterministic policy: one evaluation, whatever the seeds
-                    specs.append(dict(base, name=f"shipped_s0_h{hs}_p{p:g}", policy=model_ckpt))
-                    if args.mean_inference and hs == args.hidden_seed:
-                        specs.append(dict(base, name=f"shipped_s0_h{hs}_p{p:g}_mean", inference="mean",
-                                          policy=model_ckpt))
-                    continue
-                for s in range(cfg["seeds"]):
-                    specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}",
-                                      policy=os.path.join(work, "runs", f"{m}_s{s}", "ckpt")))
-                    if args.mean_inference and hs == args.hidden_seed:
-                        specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}_mean", inference="mean",
-                                          policy=os.path.join(work, "runs", f"{m}_s{s}", "ckpt")))
-    for sp in specs:  # a result is reused only for the same spec and the same final checkpoint
-        if sp.get("policy"):
-            sp["checkpoint_step"] = open(os.path.join(sp["policy"], "latest")).read().strip()
+    def hidden_seeds(self):
+        extra, hs = self.cfg.get("extra_hidden_seed"), self.args.hidden_seed
+        return [hs] + ([extra] if extra is not None and extra >= 0 and extra != hs else [])
 
-    def _fresh(sp):
-        path = os.path.join(out, "eval", sp["name"] + ".json")
-        if not os.path.exists(path):
-            return False
-        return json.load(open(path)).get("spec") == sp
+    def eval_specs(self):
+        """One spec per controller / policy, payload and hidden seed (`eval_jobs.evaluate_spec`)."""
+        args, cfg, methods = self.args, self.cfg, self.methods
+        specs = []
+        for hs in self.hidden_seeds():
+            for p in PAYLOADS:
+                base = {"n": cfg["test_n"], "cache_dir": args.cache_dir, "hidden_seed": hs, "payload": p}
+                specs.append(dict(base, name=f"baseline_h{hs}_p{p:g}", controller="id"))
+                if hs == args.hidden_seed:
+                    for kind in ("position_pd", "velocity_pd"):
+                        specs.append(dict(base, name=f"{kind}_h{hs}_p{p:g}", controller=kind))
+                for tag, _, g in self.pi_cols:
+                    specs.append(dict(base, name=f"{tag}_h{hs}_p{p:g}", controller="id", pi=g))
+                mean = args.mean_inference and hs == args.hidden_seed
+                for m in methods:
+                    if m == "shipped":  # one deterministic policy: one evaluation, whatever the seeds
+                        pols = [(0, self.model_ckpt)]
+                    else:
+                        pols = [(s, os.path.join(self.run_dir(m, s), "ckpt")) for s in range(cfg["seeds"])]
+                    for s, pol in pols:
+                        specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}", policy=pol))
+                        if mean:
+                            specs.append(dict(base, name=f"{m}_s{s}_h{hs}_p{p:g}_mean", inference="mean", policy=pol))
+        for sp in specs:  # a result is reused only for the same spec and the same final checkpoint
+            if sp.get("policy"):
+                sp["checkpoint_step"] = open(os.path.join(sp["policy"], "latest")).read().strip()
+        return specs
 
-    from srcp_jax import trajectories as trj
+    def evaluate(self, specs):
+        """{spec name: evaluation JSON}, computing those without a result for the same spec."""
+        out, cfg = self.out, self.cfg
 
-    trj.standard_set("test", cache_dir=args.cache_dir)  # generate / cache once, before the workers
-    todo = [sp for sp in specs if not _fresh(sp)]
-    reused_evals = [sp["name"] for sp in specs if sp not in todo]
-    for name in reused_evals:
-        with open(os.path.join(out, "eval", name + ".json")) as fh:
-            ledger.reused(f"eval_{name}_s", json.load(fh).get("wallclock_s"))
-    if reused_evals:
-        reused_msgs.append(f"{len(reused_evals)} evaluations in {os.path.join(out, 'eval')}")
-    stage(f"evaluating {len(todo)} of {len(specs)} controller/payload combinations on {cfg['test_n']} test "
-          f"trajectories, {cfg['jobs']} in parallel"
-          + (f"; reusing {len(reused_evals)} earlier results (same spec and checkpoint) from "
-             f"{os.path.join(out, 'eval')}: {', '.join(reused_evals)}" if reused_evals else ""))
-    t_eval = time.perf_counter()
-    with cf.ProcessPoolExecutor(max_workers=cfg["jobs"], mp_context=mp.get_context("spawn")) as pool:
-        futs = {pool.submit(evaluate_spec, sp): sp for sp in todo}
-        for k, f in enumerate(cf.as_completed(futs), 1):
-            sp, res = futs[f], f.result()
-            provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
-            ledger.ran(f"eval_{sp['name']}_s", res["wallclock_s"])
-            stage(f"evaluated {sp['name']} ({k}/{len(todo)}): Σ error {res['sum_error_1e-2rad']:.2f}e-2 rad")
-    if todo:
-        ledger.ran("evaluation_s", time.perf_counter() - t_eval)
-    else:
-        ledger.reused("evaluation_s")
-    evals = {}
-    for sp in specs:
-        with open(os.path.join(out, "eval", sp["name"] + ".json")) as fh:
-            evals[sp["name"]] = json.load(fh)
-    if bar:
-        bar.update(1)
+        def fresh(sp):
+            path = os.path.join(out, "eval", sp["name"] + ".json")
+            return os.path.exists(path) and json.load(open(path)).get("spec") == sp
+
+        from srcp_jax import trajectories as trj
+
+        trj.standard_set("test", cache_dir=self.args.cache_dir)  # generate / cache once, before the workers
+        todo = [sp for sp in specs if not fresh(sp)]
+        reused = [sp["name"] for sp in specs if sp not in todo]
+        for name in reused:
+            with open(os.path.join(out, "eval", name + ".json")) as fh:
+                self.ledger.reused(f"eval_{name}_s", json.load(fh).get("wallclock_s"))
+        if reused:
+            self.reused_msgs.append(f"{len(reused)} evaluations in {os.path.join(out, 'eval')}")
+        self.stage(f"evaluating {len(todo)} of {len(specs)} controller/payload combinations on {cfg['test_n']} test "
+                   f"trajectories, {cfg['jobs']} in parallel"
+                   + (f"; reusing {len(reused)} earlier results (same spec and checkpoint) from "
+                      f"{os.path.join(out, 'eval')}: {', '.join(reused)}" if reused else ""))
+        t_eval = time.perf_counter()
+        with cf.ProcessPoolExecutor(max_workers=cfg["jobs"], mp_context=mp.get_context("spawn")) as pool:
+            futs = {pool.submit(evaluate_spec, sp): sp for sp in todo}
+            for k, f in enumerate(cf.as_completed(futs), 1):
+                sp, res = futs[f], f.result()
+                provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
+                self.ledger.ran(f"eval_{sp['name']}_s", res["wallclock_s"])
+                self.stage(f"evaluated {sp['name']} ({k}/{len(todo)}): Σ error {res['sum_error_1e-2rad']:.2f}e-2 rad")
+        if todo:
+            self.ledger.ran("evaluation_s", time.perf_counter() - t_eval)
+        else:
+            self.ledger.reused("evaluation_s")
+        evals = {}
+        for sp in specs:
+            with open(os.path.join(out, "eval", sp["name"] + ".json")) as fh:
+                evals[sp["name"]] = json.load(fh)
+        return evals
 
     # ---- 4. tables, figures, summary ------------------------------------------------------------
-    hs = args.hidden_seed
-    ilc = None
-    if args.ilc_json and os.path.exists(os.path.join(ROOT, args.ilc_json)):
-        with open(os.path.join(ROOT, args.ilc_json)) as fh:
-            ilc = json.load(fh)
-    from srcp_jax import evaluation as ev
+    def seeds_of(self, m):
+        return [0] if m == "shipped" else list(range(self.cfg["seeds"]))
 
-    def seeds_of(m):
-        return [0] if m == "shipped" else list(range(cfg["seeds"]))
-
-    tables, summary_methods, summary_pi = [], {}, {}
-    for p in PAYLOADS:
+    def columns(self, evals, p, ilc):
+        """(Table I/II columns at payload p on the main hidden seed, the ILC entry used or None)."""
+        hs = self.args.hidden_seed
         cols = {"baseline (ID)": pooled([evals[f"baseline_h{hs}_p{p:g}"]]),
                 "position PD": pooled([evals[f"position_pd_h{hs}_p{p:g}"]]),
                 "velocity PD": pooled([evals[f"velocity_pd_h{hs}_p{p:g}"]])}
@@ -596,30 +622,22 @@ def main(argv=None):
         if ilc is not None:
             for e in ilc.get("entries", []):
                 if abs(float(e.get("payload_kg", -1)) - p) < 1e-9 and int(e.get("hidden_seed", hs)) == hs:
-                    ilc_entry = dict(e, source=args.ilc_json)
+                    ilc_entry = dict(e, source=self.args.ilc_json)
                     cols[ilc_label(e)] = e
-        for tag, label, _ in pi_cols:
+        for tag, label, _ in self.pi_cols:
             cols[label] = pooled([evals[f"{tag}_h{hs}_p{p:g}"]])
-        for m in methods:
-            cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in seeds_of(m)])
-        if args.mean_inference:
-            for m in methods:
-                cols[LABELS[m] + MEAN_LABEL] = pooled(
-                    [evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in seeds_of(m)])
+        for m in self.methods:
+            cols[LABELS[m]] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}"] for s in self.seeds_of(m)])
+        if self.args.mean_inference:
+            for m in self.methods:
+                cols[LABELS[m] + MEAN_LABEL] = pooled([evals[f"{m}_s{s}_h{hs}_p{p:g}_mean"] for s in self.seeds_of(m)])
+        return cols, ilc_entry
+
+    def method_entries(self, evals, p, cols, summary_methods, summary_pi):
+        """Add payload p's numbers to the summary's per-method and per-PI entries."""
+        hss = self.hidden_seeds()
+        hs2 = hss[1] if len(hss) > 1 else None
         base_sum, base_ee = cols["baseline (ID)"]["sum_error_1e-2rad"], cols["baseline (ID)"]["ee_error_cm"]
-        tables.append(payload_heading(p, hs, cfg["test_n"], cfg["seeds"], ilc_entry) + "\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
-                      + ev.format_table1(cols) + "\n\nTable II: EE position error, cm\n\n" + ev.format_table2(cols))
-        smooth = ["| controller | Σ mean |q̇ error| (rad/s) | jerk RMS (rad/s³) | at bound | clipped | max |q_f − q_r| (rad) | aborts / 100 |",
-                  "|---|---|---|---|---|---|---|"]
-        for name, c in cols.items():
-            if "smoothness" not in c:
-                continue
-            sm = c["smoothness"]
-            smooth.append(f"| {name} | {c.get('vel_error_sum_rad_s', float('nan')):.2f} | {sm.get('jerk_rms', float('nan')):.1f} | {sm.get('fraction_at_bound', float('nan')):.3f} | "
-                          f"{sm.get('fraction_clipped', float('nan')):.3f} | {sm.get('max_correction_rad', 0):.3f} | "
-                          f"{c.get('aborts_per_100', float('nan')):.1f} |")
-        tables.append("Smoothness and safety (commanded reference)\n\n" + "\n".join(smooth))
-        hs2 = hidden_seeds[1] if len(hidden_seeds) > 1 else None
 
         def other_seed(names):  # the same controller on the other hidden seed
             b2 = evals[f"baseline_h{hs2}_p{p:g}"]["sum_error_1e-2rad"]
@@ -627,84 +645,125 @@ def main(argv=None):
             return {"hidden_seed": hs2, "improvement_x": b2 / c2["sum_error_1e-2rad"],
                     "sum_error_1e-2rad": c2["sum_error_1e-2rad"], "baseline_sum_error_1e-2rad": b2}
 
-        for tag, label, g in pi_cols:
+        for tag, label, g in self.pi_cols:
             e = summary_pi.setdefault(tag, {"label": label, "gains": g})
             e[f"payload_{p:g}"] = {**method_summary(cols[label], base_sum, base_ee),
                                    "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee}
             if hs2 is not None:
                 e[f"payload_{p:g}"]["other_hidden_seed"] = other_seed([f"{tag}_h{hs2}_p{p:g}"])
-        for m in methods:
+        for m in self.methods:
             c = cols[LABELS[m]]
             entry = summary_methods.setdefault(m, {"label": LABELS[m]})
             entry[f"payload_{p:g}"] = {**method_summary(c, base_sum, base_ee),
                                        "baseline_sum_error_1e-2rad": base_sum, "baseline_ee_error_cm": base_ee,
                                        # Σ error of the method over the PI baseline's (< 1: better than PI)
                                        "sum_error_over_pi": {tag: c["sum_error_1e-2rad"] / cols[label]["sum_error_1e-2rad"]
-                                                             for tag, label, _ in pi_cols}}
+                                                             for tag, label, _ in self.pi_cols}}
             entry["inference_latency_ms_mean"] = c.get("inference_latency_ms_mean")
-            if m == "shipped":
-                entry["model"] = os.path.relpath(model_ckpt, ROOT)
+            if m in ("shipped", "shipped_ft"):
+                entry["model"] = os.path.relpath(self.model_ckpt, ROOT)
             if m in TRAINED:
-                runs = [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
-                sums = [json.load(open(os.path.join(r, "summary.json"))) for r in runs]
-                entry["online_episodes"] = n_episodes[m]
-                if m == "shipped_ft":
-                    entry["model"] = os.path.relpath(model_ckpt, ROOT)
-                entry["trajectories_to_2x"] = [x["trajectories_to_2x"] for x in sums]
-                entry["robot_minutes_to_2x"] = [x["robot_minutes_to_2x"] for x in sums]
-                entry["wallclock_s"] = [x["wallclock_s"] for x in sums]
-                entry["real_time_factor"] = [x["real_time_factor"] for x in sums]
-                entry["final_alpha"] = [x["final_alpha"] for x in sums]
-            if args.mean_inference:
+                sums = [json.load(open(os.path.join(self.run_dir(m, s), "summary.json"))) for s in range(self.cfg["seeds"])]
+                entry["online_episodes"] = self.n_episodes[m]
+                for k in ("trajectories_to_2x", "robot_minutes_to_2x", "wallclock_s", "real_time_factor", "final_alpha"):
+                    entry[k] = [x[k] for x in sums]
+            if self.args.mean_inference:
                 entry[f"payload_{p:g}"]["mean_inference"] = method_summary(cols[LABELS[m] + MEAN_LABEL], base_sum, base_ee)
             if hs2 is not None:
                 entry[f"payload_{p:g}"]["other_hidden_seed"] = other_seed(
-                    [f"{m}_s{s}_h{hs2}_p{p:g}" for s in seeds_of(m)])
-    if model_ckpt is not None:
-        tables.insert(0, f"Shipped policy: {os.path.relpath(model_ckpt, ROOT)}"
-                      + (f"; '{LABELS['shipped_ft']}': {n_episodes['shipped_ft']} real-robot training trajectories "
-                         f"from it, {cfg['seeds']} seed(s)" if "shipped_ft" in methods else ""))
-    md = "\n\n".join(tables)
-    with open(os.path.join(out, "tables.md"), "w") as fh:
-        fh.write(md + "\n")
-    base_train = evals[f"baseline_h{hs}_p0"]
-    run_groups = {LABELS[m]: [os.path.join(work, "runs", f"{m}_s{s}") for s in range(cfg["seeds"])]
-                  for m in methods if m in TRAINED}
-    curves = plot_fig4(out, run_groups, ii_runs,
-                       {"sum": base_train["sum_error_1e-2rad"], "vel": float(np.sum(base_train["per_joint_vel_error"]))})
-    logs = {"baseline": evals[f"baseline_h{hs}_p0"]["plot_log"]}
-    for tag, label, _ in pi_cols[:1]:
-        logs[label] = evals[f"{tag}_h{hs}_p0"]["plot_log"]
-    for m in methods:
-        logs[LABELS[m]] = evals[f"{m}_s0_h{hs}_p0"]["plot_log"]
-    plot_fig3(out, logs)
-    ledger.save()
-    summary = {"preset": args.preset, "config": cfg, "methods": summary_methods, "pi_baselines": summary_pi,
-               # each step's time when it was computed (kept when a rerun reuses it; null: not recorded)
-               "timings_s": ledger.steps, "reused": ledger.this["reused"],
-               "wallclock_total_s": ledger.total_s(), "wallclock_this_invocation_s": time.perf_counter() - _T0,
-               "curves": curves, "curve_smoothing": f"trailing moving mean over {SMOOTH_WINDOW} episodes",
-               **provenance.provenance({"preset": args.preset, **cfg, "hidden_seed": hs},
-                                       {"seeds": list(range(cfg["seeds"])), "hidden_seed": hs})}
-    summary["git_commit"] = commit  # the tree when this command started (see child_env)
-    provenance.write_json(os.path.join(out, "summary.json"), summary)
-    if bar:
-        bar.update(1)
-        bar.close()
-    print(md)
-    print("\nmethod | payload | Σ error (1e-2 rad) [95% CI] | improvement | EE improvement | to 2x (traj)")
-    for m, e in list(summary_pi.items()) + list(summary_methods.items()):
+                    [f"{m}_s{s}_h{hs2}_p{p:g}" for s in self.seeds_of(m)])
+
+    def report(self, evals, ii_runs):
+        """tables.md, Fig. 3, Fig. 4, summary.json; returns (tables markdown, summary)."""
+        args, cfg, out, hs = self.args, self.cfg, self.out, self.args.hidden_seed
+        ilc = None
+        if args.ilc_json and os.path.exists(os.path.join(ROOT, args.ilc_json)):
+            with open(os.path.join(ROOT, args.ilc_json)) as fh:
+                ilc = json.load(fh)
+        from srcp_jax import evaluation as ev
+
+        tables, summary_methods, summary_pi = [], {}, {}
         for p in PAYLOADS:
-            x = e[f"payload_{p:g}"]
-            ci = x["sum_error_1e-2rad"]["ci95"]
-            print(f"{e['label']} | {p:g} kg | {x['sum_error_1e-2rad']['mean']:.2f}"
-                  f"{'' if ci is None else f' ± {ci:.2f}'} | {x['improvement_x']:.2f}x | {x['ee_improvement_x']:.2f}x | "
-                  f"{e.get('trajectories_to_2x', '-')}")
-    if reused_msgs:
-        print(f"reused from earlier invocations (their original timings kept in {out}/timings.json): "
-              + "; ".join(reused_msgs))
-    print(f"wrote {out}/summary.json, tables.md, fig3_tracking.png, fig4_learning_curves.png "
-          f"({time.perf_counter() - _T0:.0f} s)")
+            cols, ilc_entry = self.columns(evals, p, ilc)
+            tables.append(payload_heading(p, hs, cfg["test_n"], cfg["seeds"], ilc_entry)
+                          + "\n\nTable I: joint position error, 1e-2 rad (mean ± pooled SD)\n\n"
+                          + ev.format_table1(cols) + "\n\nTable II: EE position error, cm\n\n" + ev.format_table2(cols))
+            tables.append("Smoothness and safety (commanded reference)\n\n" + smoothness_table(cols))
+            self.method_entries(evals, p, cols, summary_methods, summary_pi)
+        if self.model_ckpt is not None:
+            tables.insert(0, f"Shipped policy: {os.path.relpath(self.model_ckpt, ROOT)}"
+                          + (f"; '{LABELS['shipped_ft']}': {self.n_episodes['shipped_ft']} real-robot training "
+                             f"trajectories from it, {cfg['seeds']} seed(s)" if "shipped_ft" in self.methods else ""))
+        md = "\n\n".join(tables)
+        with open(os.path.join(out, "tables.md"), "w") as fh:
+            fh.write(md + "\n")
+        base_train = evals[f"baseline_h{hs}_p0"]
+        run_groups = {LABELS[m]: [self.run_dir(m, s) for s in range(cfg["seeds"])] for m in self.methods if m in TRAINED}
+        curves = plot_fig4(out, run_groups, ii_runs,
+                           {"sum": base_train["sum_error_1e-2rad"], "vel": float(np.sum(base_train["per_joint_vel_error"]))})
+        logs = {"baseline": evals[f"baseline_h{hs}_p0"]["plot_log"]}
+        for tag, label, _ in self.pi_cols[:1]:
+            logs[label] = evals[f"{tag}_h{hs}_p0"]["plot_log"]
+        for m in self.methods:
+            logs[LABELS[m]] = evals[f"{m}_s0_h{hs}_p0"]["plot_log"]
+        plot_fig3(out, logs)
+        self.ledger.save()
+        summary = {"preset": args.preset, "config": cfg, "methods": summary_methods, "pi_baselines": summary_pi,
+                   # each step's time when it was computed (kept when a rerun reuses it; null: not recorded)
+                   "timings_s": self.ledger.steps, "reused": self.ledger.this["reused"],
+                   "wallclock_total_s": self.ledger.total_s(), "wallclock_this_invocation_s": time.perf_counter() - _T0,
+                   "curves": curves, "curve_smoothing": f"trailing moving mean over {SMOOTH_WINDOW} episodes",
+                   **provenance.provenance({"preset": args.preset, **cfg, "hidden_seed": hs},
+                                           {"seeds": list(range(cfg["seeds"])), "hidden_seed": hs})}
+        summary["git_commit"] = self.commit  # the tree when this command started (see child_env)
+        provenance.write_json(os.path.join(out, "summary.json"), summary)
+        return md, summary
+
+    def print_summary(self, md, summary):
+        print(md)
+        print("\nmethod | payload | Σ error (1e-2 rad) [95% CI] | improvement | EE improvement | to 2x (traj)")
+        for e in list(summary["pi_baselines"].values()) + list(summary["methods"].values()):
+            for p in PAYLOADS:
+                x = e[f"payload_{p:g}"]
+                ci = x["sum_error_1e-2rad"]["ci95"]
+                print(f"{e['label']} | {p:g} kg | {x['sum_error_1e-2rad']['mean']:.2f}"
+                      f"{'' if ci is None else f' ± {ci:.2f}'} | {x['improvement_x']:.2f}x | {x['ee_improvement_x']:.2f}x | "
+                      f"{e.get('trajectories_to_2x', '-')}")
+        if self.reused_msgs:
+            print(f"reused from earlier invocations (their original timings kept in {self.out}/timings.json): "
+                  + "; ".join(self.reused_msgs))
+        print(f"wrote {self.out}/summary.json, tables.md, fig3_tracking.png, fig4_learning_curves.png "
+              f"({time.perf_counter() - _T0:.0f} s)")
+
+
+def smoothness_table(cols: dict) -> str:
+    rows = ["| controller | Σ mean |q̇ error| (rad/s) | jerk RMS (rad/s³) | at bound | clipped | max |q_f − q_r| (rad) | aborts / 100 |",
+            "|---|---|---|---|---|---|---|"]
+    for name, c in cols.items():
+        if "smoothness" not in c:
+            continue
+        sm = c["smoothness"]
+        rows.append(f"| {name} | {c.get('vel_error_sum_rad_s', float('nan')):.2f} | {sm.get('jerk_rms', float('nan')):.1f} | "
+                    f"{sm.get('fraction_at_bound', float('nan')):.3f} | {sm.get('fraction_clipped', float('nan')):.3f} | "
+                    f"{sm.get('max_correction_rad', 0):.3f} | {c.get('aborts_per_100', float('nan')):.1f} |")
+    return "\n".join(rows)
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    pipe = Pipeline(args, *resolve_config(ap, args))
+    ii_ckpts, ii_runs = pipe.informed_init()
+    pipe.step_done()
+    pipe.online(ii_ckpts)
+    pipe.step_done()
+    evals = pipe.evaluate(pipe.eval_specs())
+    pipe.step_done()
+    md, summary = pipe.report(evals, ii_runs)
+    pipe.step_done()
+    if pipe.bar:
+        pipe.bar.close()
+    pipe.print_summary(md, summary)
 
 
 if __name__ == "__main__":
