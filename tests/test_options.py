@@ -114,6 +114,19 @@ def test_residual_policy_at_zero_correction_is_the_pi_baseline():
         pi_law.make_pi_step(cfg)
 
 
+def test_zero_actor_head_starts_at_no_correction():
+    assert "actor_head_init" not in sac.SACConfig().to_dict()  # the paper's dict (and hash) is unchanged
+    cfg = sac.SACConfig(action_size=7, beta_param_scale=300.0, actor_head_init="zeros")
+    assert sac.SACConfig.from_dict(cfg.to_dict()) == cfg
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (5, 112), minval=-1.0, maxval=1.0)
+    dist = sac.apply_policy(cfg, agent.actor_params, obs)
+    np.testing.assert_array_equal(dist.mode(), 0.5)  # alpha = beta = 300 / 2 on every dimension
+    np.testing.assert_allclose(dist.mean(), 0.5, rtol=1e-6)
+    with pytest.raises(ValueError, match="actor_head_init"):
+        sac.SACConfig(actor_head_init="ones")
+
+
 @pytest.mark.slow
 def test_policy_step_of_a_position_only_agent():
     from srcp_jax import policy

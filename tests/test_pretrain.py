@@ -275,3 +275,19 @@ def test_cli_rejects_bad_device_flags(capsys):
             main(base + extra)
         assert e.value.code == 2
         assert msg in capsys.readouterr().err, extra
+
+
+def test_residual_mdp_reports_the_vendor_baseline_and_the_base_law(envs, trainer, run):
+    """With a base law, u = 0.5 is the PI law: the baseline stays the vendor controller alone (the
+    paper MDP's zero correction on the same episodes) and the base law is reported beside it."""
+    res, _ = run
+    resid = mdp.MDPConfig(base_kp=0.4, base_ki=0.3)
+    tr, ev = (ToyEnv(np.asarray(e.bank_q), np.asarray(e.bank_qd), np.asarray(e.bank_len), mdp_cfg=resid) for e in envs)
+    t = Pretrainer(tr, SACConfig(), PCFG, ev)
+    state = t.init()
+    m = t.evaluate(state)
+    base = trainer.baseline(res.state)
+    np.testing.assert_allclose(m["eval/baseline_joint_err_sum_1e2rad"], base["joint_err_sum_1e2rad"], rtol=1e-5)
+    law = float(m["eval/base_law_joint_err_sum_1e2rad"][0])
+    assert law < base["joint_err_sum_1e2rad"]  # the PI law removes the toy plant's steady offset
+    assert "eval/base_law_joint_err_sum_1e2rad" not in trainer.evaluate(res.state)

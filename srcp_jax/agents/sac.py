@@ -61,6 +61,7 @@ from srcp_jax.agents.replay import ReplayBuffer, Transition, replay_sample
 
 POLICIES = ("beta", "tanh_gaussian")
 BETA_SAMPLERS = ("implicit", "jax")
+ACTOR_HEAD_INITS = ("default", "zeros")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +95,9 @@ class SACConfig(configs.Config):
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
+    # Option beyond the paper: "zeros" starts the actor's output layer at zero, so a fresh Beta
+    # policy's mode and mean are exactly u = 0.5 (no correction; with a residual MDP: the base law).
+    actor_head_init: str = "default"
     # The loops' data flow (batch size, replay capacity, learning starts, utd) is theirs:
     # `training.online_state.OnlineConfig`, `training.pretrain.PretrainConfig`.
 
@@ -102,6 +106,8 @@ class SACConfig(configs.Config):
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if self.beta_sampler not in BETA_SAMPLERS:
             raise ValueError(f"beta_sampler must be one of {BETA_SAMPLERS}, got {self.beta_sampler!r}")
+        if self.actor_head_init not in ACTOR_HEAD_INITS:
+            raise ValueError(f"actor_head_init must be one of {ACTOR_HEAD_INITS}, got {self.actor_head_init!r}")
         for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
             object.__setattr__(self, name, tuple(int(s) for s in getattr(self, name)))
         err = _range_error(self)
@@ -117,10 +123,18 @@ class SACConfig(configs.Config):
         per_dim = special.betaln(c, c) - 2.0 * (c - 1.0) * special.digamma(c) + (2.0 * c - 2.0) * special.digamma(2.0 * c)
         return float(self.action_size * per_dim)
 
+    def to_dict(self) -> dict[str, Any]:
+        """All fields, except the options beyond the paper (`OPTION_FIELDS`) at their defaults, so
+        a configuration keeps the hash it had before the option existed."""
+        return configs.to_dict(self, omit_defaults=OPTION_FIELDS)
+
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SACConfig":
         """Strict (`configs.from_dict`); keys of older files that this version drops: `LEGACY_FIELDS`."""
         return configs.from_dict(cls, d, legacy=LEGACY_FIELDS)
+
+
+OPTION_FIELDS = ("actor_head_init",)
 
 
 # Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
@@ -253,6 +267,9 @@ def create_agent(rng: jax.Array, cfg: SACConfig = SACConfig()) -> SACAgent:
 def _create_agent(rng, cfg):
     rng, k_actor, k_critic = jax.random.split(rng, 3)
     actor_params = init_actor(k_actor, _actor(cfg), cfg.obs_size)
+    if cfg.actor_head_init == "zeros":
+        actor_params = {**actor_params, **{h: jax.tree.map(jnp.zeros_like, actor_params[h])
+                                           for h in ("head_first", "head_second")}}
     critic_params = init_critic(k_critic, _critic(cfg), cfg.obs_size, cfg.action_size)
     opt = make_optimizer(cfg)
     log_alpha = jnp.asarray(np.log(cfg.init_temperature), jnp.float32)

@@ -44,6 +44,7 @@ of batching, which are nil on CPU in the tests).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -57,6 +58,7 @@ from flax import struct
 
 from srcp_jax import baxter_facts as bf
 from srcp_jax import configs
+from srcp_jax import mdp
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import ReplayBuffer, Transition, example_transition, replay_init, replay_insert
 
@@ -259,6 +261,7 @@ class Pretrainer:
         self.batch_sharding = None  # set by the data-parallel trainer (srcp_jax.training.distributed)
         self._compiled: dict = {}
         self._baseline_cache = None
+        self._base_law_cache = None  # residual MDPs: u = 0.5 is the base law, not the vendor controller
         self.compile_s: dict[str, float] = {}
 
     # ---------------------------------------------------------------------------------------- init
@@ -413,9 +416,9 @@ class Pretrainer:
         return new, metrics
 
     # --------------------------------------------------------------------------------- evaluation
-    def _rollout(self, policy_fn, key, traj):
+    def _rollout(self, policy_fn, key, traj, env=None):
         """One eval episode from reset(key, traj) to its end; per-episode summaries."""
-        env = self.eval_env
+        env = self.eval_env if env is None else env
         s0 = env.reset(key, traj)
         acc0 = {"n": jnp.float32(0.0), "reward": jnp.float32(0.0), "e_q": jnp.float32(0.0),
                 "e_v": jnp.float32(0.0), "err_q": jnp.zeros((bf.NUM_JOINTS,), jnp.float32),
@@ -438,10 +441,10 @@ class Pretrainer:
         return {"reward": acc["reward"] / n, "e_q": acc["e_q"] / n, "e_v": acc["e_v"] / n,
                 "err_q": acc["err_q"] / n, "abort": acc["abort"]}
 
-    def _episodes(self, policy_fn):
+    def _episodes(self, policy_fn, env=None):
         n = self.pcfg.eval_episodes
         keys = jax.random.split(jax.random.PRNGKey(self.pcfg.eval_seed), n)
-        per = jax.vmap(lambda k, i: self._rollout(policy_fn, k, i))(keys, jnp.arange(n, dtype=jnp.int32))
+        per = jax.vmap(lambda k, i: self._rollout(policy_fn, k, i, env))(keys, jnp.arange(n, dtype=jnp.int32))
         joint = 100.0 * per["err_q"]  # (n, 7) per-trajectory time-averaged |Δq_j|, 1e-2 rad
         total = jnp.sum(joint, axis=-1)
         out = {"reward": jnp.mean(per["reward"]), "e_q": jnp.mean(per["e_q"]), "e_v": jnp.mean(per["e_v"]),
@@ -479,12 +482,28 @@ class Pretrainer:
             args = self._eval_args(state.agent.actor_params, False)
             m = jax.device_get(self._compiled_fn("evaluate", self._eval_jit, *args)(*args))
             self.compile_s["baseline_run"] = time.perf_counter() - t0
-            self._baseline_cache = {k: float(np.asarray(v)[0]) for k, v in m.items()}
+            m = {k: float(np.asarray(v)[0]) for k, v in m.items()}
+            if mdp.has_base_law(self.eval_env.mdp_cfg):
+                self._base_law_cache, m = m, self._vendor_baseline()
+            self._baseline_cache = m
         return dict(self._baseline_cache)
 
+    def _vendor_baseline(self) -> dict[str, float]:
+        """A residual MDP's baseline: the same eval episodes with the base law off and u = 0.5,
+        i.e. the vendor controller alone (one extra compile, once)."""
+        cfg = self.eval_env.mdp_cfg
+        env0 = copy.copy(self.eval_env)  # instances hold static things only: the bank is shared
+        env0.mdp_cfg = dataclasses.replace(cfg, base_kp=(0.0,) * mdp.NUM_JOINTS, base_ki=(0.0,) * mdp.NUM_JOINTS)
+        u0 = jnp.full((self.env.action_size,), 0.5, jnp.float32)
+        t0 = time.perf_counter()
+        m = jax.device_get(jax.jit(lambda: self._episodes(lambda obs: u0, env0))())
+        self.compile_s["vendor_baseline_run"] = time.perf_counter() - t0
+        return {k: float(np.asarray(v)) for k, v in m.items()}
+
     def evaluate(self, state: PretrainState) -> dict[str, np.ndarray]:
-        """Policy-mode metrics per seed ('eval/...', arrays (S,)), with the baseline beside them and
-        improvement_x = baseline Σ joint error / policy Σ joint error."""
+        """Policy-mode metrics per seed ('eval/...', arrays (S,)), with the baseline (the vendor
+        controller alone, also for a residual MDP) beside them and improvement_x = baseline Σ joint
+        error / policy Σ joint error."""
         if self.eval_env is None:
             raise ValueError("no eval env was given")
         base = self.baseline(state)
@@ -496,6 +515,9 @@ class Pretrainer:
         for k in ("reward", "e_q", "e_v", "joint_err_sum_1e2rad", "abort_frac"):
             out[f"eval/baseline_{k}"] = np.full((s,), base[k], np.float32)
         out["eval/improvement_x"] = base["joint_err_sum_1e2rad"] / m["joint_err_sum_1e2rad"]
+        if self._base_law_cache is not None:  # the base law alone (u = 0.5) beside the vendor baseline
+            out["eval/base_law_joint_err_sum_1e2rad"] = np.full((s,), self._base_law_cache["joint_err_sum_1e2rad"],
+                                                                np.float32)
         return out
 
     # ------------------------------------------------------------------------------------ chunks
