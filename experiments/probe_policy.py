@@ -186,6 +186,12 @@ def main(argv=None):
               "static_poses": args.static_poses, "static_hold_s": args.static_hold_s,
               "static_tail_s": args.static_tail_s, "bound_tol": args.bound_tol, "trajectory_set": "validation",
               "trajectory_metadata": {k: v for k, v in trajs.metadata.items() if k in ("seed", "version", "n")}}
+    if mdp.has_base_law(mdp_cfg):  # residual policy: the derivatives above are the policy's part only
+        desc = dict(desc, base_law={"kp": list(mdp_cfg.base_kp), "ki": list(mdp_cfg.base_ki),
+                                    "residual_scale": mdp_cfg.residual_scale,
+                                    "one_step_d_aq_d_dq": [-(a + b) for a, b in zip(mdp_cfg.base_kp, mdp_cfg.base_ki)],
+                                    "note": "the base law adds one_step_d_aq_d_dq to d_aq_d_dq where its "
+                                            "integral is not clamped; the bias pass-through is of the whole law"})
     out = {"name": name, "kind": kind, "law": desc,
            "definitions": {
                "d_aq_d_dq": "∂a_q,j/∂Δq_j, rad/rad: a_q = (2u - 1) a_max,q the q correction before the filter, "

@@ -17,6 +17,9 @@ is 0 instead):
   * d_aq_d_qo[j]     = the total derivative w.r.t. the reading q_o,j(t), which enters both the
     Δq slot and p_o(t) (`mdp.scale_point`, 2/(hi - lo)): what a change of the encoder reading does
   * cross (7, 7)     = ∂a_q,i/∂Δq_j (off-diagonal: coupling between joints)
+For a residual MDP (`mdp.MDPConfig.base_kp` / `base_ki`) the derivatives are those of the
+policy's part, residual_scale (2u - 1) a_max,q; the base law adds -(k_p + k_i) per step to
+∂a_q/∂Δq where its integral is not clamped.
 For the PI law (`pi_u_fn`), hold='integral' feeds I(t) as aux, so ∂a_q/∂Δq = -k_p exactly (the
 proportional gain); hold='previous' feeds I(t-1), so the one-step derivative is -(k_p + k_i)
 (Δq(t) also enters I(t); -k_p alone where the anti-windup clamp is active); both give
@@ -111,7 +114,7 @@ def pi_u_fn(kp, ki, mdp_cfg: mdp.MDPConfig, hold: str = "integral") -> Callable:
 
 def state_derivatives(mdp_cfg: mdp.MDPConfig, jac_u: jnp.ndarray) -> dict[str, jnp.ndarray]:
     """Physical feedback derivatives (module docstring) from the Jacobian ∂u/∂obs (A, 112)."""
-    am = mdp.a_max(mdp_cfg)[mdp.Q_PART]
+    am = mdp.a_max(mdp_cfg)[mdp.Q_PART] * mdp_cfg.residual_scale  # the policy's part of a residual MDP
     sc = state_scales(mdp_cfg)
     jq = jac_u[:NJ]  # rows of the q part
     cross = 2.0 * am[:, None] * jq[:, DQ] * sc["dq"][None, :]
