@@ -127,6 +127,26 @@ def test_zero_actor_head_starts_at_no_correction():
         sac.SACConfig(actor_head_init="ones")
 
 
+def test_actor_delay_keeps_actor_and_temperature_while_the_critic_learns():
+    from srcp_jax.agents.replay import Transition
+
+    cfg = sac.SACConfig(action_size=7, actor_delay_updates=2)
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
+    k = jax.random.split(jax.random.PRNGKey(1), 2)
+    batch = Transition(obs=jax.random.uniform(k[0], (8, 112)), action_u=jnp.full((8, 7), 0.3), reward=jnp.ones(8),
+                       next_obs=jax.random.uniform(k[1], (8, 112)), terminal=jnp.zeros(8), truncated=jnp.zeros(8))
+    same = lambda a, b: all(bool(jnp.all(x == y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731
+    a1, _ = sac.update(agent, batch)
+    a2, _ = sac.update(a1, batch)
+    assert same(a2.actor_params, agent.actor_params) and float(a2.log_alpha) == float(agent.log_alpha)
+    assert not same(a1.critic_params, agent.critic_params)  # the critic learns from the first update
+    a3, _ = sac.update(a2, batch)  # update 3 (step 2 = the delay): the actor moves
+    assert not same(a3.actor_params, agent.actor_params) and float(a3.log_alpha) != float(agent.log_alpha)
+    assert "actor_delay_updates" not in sac.SACConfig().to_dict()
+    with pytest.raises(ValueError, match="actor_delay_updates"):
+        sac.SACConfig(actor_delay_updates=-1)
+
+
 @pytest.mark.slow
 def test_policy_step_of_a_position_only_agent():
     from srcp_jax import policy

@@ -98,6 +98,9 @@ class SACConfig(configs.Config):
     # Option beyond the paper: "zeros" starts the actor's output layer at zero, so a fresh Beta
     # policy's mode and mean are exactly u = 0.5 (no correction; with a residual MDP: the base law).
     actor_head_init: str = "default"
+    # Option beyond the paper: the actor and the temperature stay fixed for the first this many
+    # updates while the critic learns the initial policy's values (a critic warm-up).
+    actor_delay_updates: int = 0
     # The loops' data flow (batch size, replay capacity, learning starts, utd) is theirs:
     # `training.online_state.OnlineConfig`, `training.pretrain.PretrainConfig`.
 
@@ -134,7 +137,7 @@ class SACConfig(configs.Config):
         return configs.from_dict(cls, d, legacy=LEGACY_FIELDS)
 
 
-OPTION_FIELDS = ("actor_head_init",)
+OPTION_FIELDS = ("actor_head_init", "actor_delay_updates")
 
 
 # Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
@@ -175,6 +178,9 @@ def _range_error(cfg: SACConfig):
         ok = np.isfinite(v) and (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
         if not ok:
             return f"SACConfig.{name} must be in {'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}, got {v!r}"
+    d = cfg.actor_delay_updates
+    if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+        return f"SACConfig.actor_delay_updates must be an integer >= 0, got {d!r}"
     if cfg.lr_max < cfg.lr_min:
         return f"SACConfig.lr_max must be >= lr_min ({cfg.lr_min:g}), got {cfg.lr_max!r}"
     if cfg.target_entropy is not None and not np.isfinite(cfg.target_entropy):
@@ -365,6 +371,12 @@ def update(agent: SACAgent, batch: Transition):
     t_loss, t_grad = jax.value_and_grad(temperature_loss)(agent.log_alpha, a_aux["log_prob"], target_entropy)
     t_updates, temp_opt_state = opt.update(t_grad, agent.temp_opt_state, agent.log_alpha)
     log_alpha = optax.apply_updates(agent.log_alpha, t_updates)
+
+    if cfg.actor_delay_updates > 0:  # critic warm-up: keep the actor, its optimizer and alpha
+        keep = agent.step < cfg.actor_delay_updates
+        hold = lambda old, new: jax.tree.map(lambda o, n: jnp.where(keep, o, n), old, new)  # noqa: E731
+        actor_params, actor_opt_state = hold(agent.actor_params, actor_params), hold(agent.actor_opt_state, actor_opt_state)
+        log_alpha, temp_opt_state = hold(agent.log_alpha, log_alpha), hold(agent.temp_opt_state, temp_opt_state)
 
     step = agent.step + 1
     do_target = (step % cfg.target_update_period) == 0
