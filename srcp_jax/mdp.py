@@ -145,6 +145,8 @@ class MDPConfig:
     l_v: float = 7.0
     reward_norm: str = "l1"  # 'l1' (paper) or 'l2' (ablation)
     action_cost: float = 0.0  # ablation: r -= action_cost * mean(|a_applied| / a_max)
+    # option beyond the paper: r -= action_rate_cost * mean(|a(t) - a(t-1)| / a_max) (applied corrections)
+    action_rate_cost: float = 0.0
     include_delta: bool = True  # ablation: False zeros the Δp_o slot
     include_history: bool = True  # ablation: False zeros the p_o(t-2), a(t-2), p_o(t-1), a(t-1) slots
     # Options beyond the paper (defaults are the paper's MDP):
@@ -220,8 +222,9 @@ class MDPConfig:
                 )
         if not 0.0 <= self.omega <= 1.0:
             errs.append(f"omega must be in [0, 1], got {self.omega}")
-        if not (math.isfinite(self.action_cost) and self.action_cost >= 0):
-            errs.append(f"action_cost must be a finite number >= 0, got {self.action_cost}")
+        for name in ("action_cost", "action_rate_cost"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                errs.append(f"{name} must be a finite number >= 0, got {getattr(self, name)}")
         if self.reward_norm not in _REWARD_NORMS:
             errs.append(f"reward_norm must be one of {_REWARD_NORMS}, got {self.reward_norm!r}")
         if errs:
@@ -274,7 +277,8 @@ class MDPConfig:
 # ----------------------------------------------------------------------------------------------
 
 
-OPTION_FIELDS = ("correct_velocity", "a_max_scale_q", "err_scale_mult", "base_kp", "base_ki", "residual_scale")
+OPTION_FIELDS = ("correct_velocity", "a_max_scale_q", "err_scale_mult", "base_kp", "base_ki", "residual_scale",
+                 "action_rate_cost")
 
 
 def has_base_law(cfg: MDPConfig) -> bool:
@@ -576,10 +580,12 @@ def reward(
     q_r_next: jnp.ndarray,
     qd_r_next: jnp.ndarray,
     a_applied: jnp.ndarray | None = None,
+    a_before: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
     """r(t) from the observation at t+1 against the UNCORRECTED reference at t+1.
-    a_applied (14,) is needed only when cfg.action_cost > 0. metrics: e_q, e_v, r_q, r_v,
-    abs_err_q (7,), abs_err_v (7,)."""
+    a_applied (14,) = a(t) is needed only when cfg.action_cost > 0 or cfg.action_rate_cost > 0,
+    a_before (14,) = a(t-1) only for the latter. metrics: e_q, e_v, r_q, r_v, abs_err_q (7,),
+    abs_err_v (7,)."""
     dq = _f(q_o_next) - _f(q_r_next)
     dv = _f(qd_o_next) - _f(qd_r_next)
     e_q, e_v = _norm(cfg, dq), _norm(cfg, dv)
@@ -589,6 +595,10 @@ def reward(
         if a_applied is None:
             raise ValueError("reward: cfg.action_cost > 0 needs a_applied")
         r = r - cfg.action_cost * jnp.mean(jnp.abs(_f(a_applied)) / a_max(cfg))
+    if cfg.action_rate_cost > 0.0:
+        if a_applied is None or a_before is None:
+            raise ValueError("reward: cfg.action_rate_cost > 0 needs a_applied and a_before")
+        r = r - cfg.action_rate_cost * jnp.mean(jnp.abs(_f(a_applied) - _f(a_before)) / a_max(cfg))
     metrics = {"e_q": e_q, "e_v": e_v, "r_q": r_q, "r_v": r_v, "abs_err_q": jnp.abs(dq), "abs_err_v": jnp.abs(dv)}
     return r, metrics
 
@@ -610,7 +620,7 @@ def post_physics(cfg: MDPConfig, hist: History, t, q_ref, qd_ref, length, q, qd,
     joint beyond its limits by more than `limit_margin` (None: no limit check); `truncated` marks
     the trajectory's end (bootstrapped). Returns (hist, obs, reward, terminal, truncated, metrics)."""
     _, p_r1, _ = reference_window(q_ref, qd_ref, length, t)
-    r, rm = reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied)
+    r, rm = reward(cfg, q, qd, p_r1[:7], p_r1[7:], a_applied, hist.a[1])  # hist.a[1] = a(t-1)
     path = jnp.any(jnp.abs(q_true - q_f) > path_tolerance)
     if limit_margin is None:
         limit = jnp.bool_(False)

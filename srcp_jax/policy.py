@@ -71,7 +71,7 @@ def make_policy_step(sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig, determinist
         p_o = jnp.asarray(p_o, jnp.float32)
         hist = jax.lax.cond(first, lambda: mdp.history_init(p_o), lambda: mdp.history_push(hist, p_o, a_prev))
         p_r_t, p_r1, p_r2 = mdp.reference_window(q_ref, qd_ref, length, t)
-        r, rm = mdp.reward(mdp_cfg, p_o[:7], p_o[7:], p_r_t[:7], p_r_t[7:], a_prev)
+        r, rm = mdp.reward(mdp_cfg, p_o[:7], p_o[7:], p_r_t[:7], p_r_t[7:], a_prev, hist.a[0])  # a(t-2) after the push
         obs = mdp.make_obs(mdp_cfg, hist, p_r_t, p_r1, p_r2)
         u = sac.act(actor_params, obs, jax.random.fold_in(key, t), deterministic=deterministic, cfg=sac_cfg)
         carry, q_f, qd_f, a_applied, info = mdp.apply_action(mdp_cfg, carry, u, p_r1[:7], p_r1[7:],

@@ -147,6 +147,28 @@ def test_actor_delay_keeps_actor_and_temperature_while_the_critic_learns():
         sac.SACConfig(actor_delay_updates=-1)
 
 
+def test_action_rate_cost_charges_the_change_of_the_applied_correction():
+    cfg = mdp.MDPConfig(action_rate_cost=2.0)
+    am = mdp.a_max(cfg)
+    z = jnp.zeros(7)
+    a_now = jnp.concatenate([0.5 * am[:7], jnp.zeros(7)])  # half the bound on every q dimension
+    r0, _ = mdp.reward(mdp.MDPConfig(), z, z, z, z)
+    r1, _ = mdp.reward(cfg, z, z, z, z, a_now, jnp.zeros(14))
+    np.testing.assert_allclose(r0 - r1, 2.0 * 0.5 * 7 / 14, rtol=1e-6)  # mean over the 14 dims
+    r2, _ = mdp.reward(cfg, z, z, z, z, a_now, a_now)
+    np.testing.assert_allclose(r2, r0, rtol=1e-6)  # a constant correction costs nothing
+    # post_physics charges a(t) against the a(t-1) its history holds
+    hist = mdp.History(p_o=jnp.zeros((3, 14)), a=jnp.stack([jnp.zeros(14), a_now]))
+    q_ref = jnp.zeros((10, 7))
+    info = {"clipped_q": jnp.zeros(7, bool), "clipped_v": jnp.zeros(7, bool)}
+    out = [mdp.post_physics(c, hist, jnp.int32(0), q_ref, q_ref, jnp.int32(10), z, z, z, jnp.bool_(True), z,
+                            jnp.zeros(14), info, 1.0)[2] for c in (mdp.MDPConfig(), cfg)]
+    np.testing.assert_allclose(out[0] - out[1], 2.0 * 0.5 * 7 / 14, rtol=1e-6)
+    with pytest.raises(ValueError, match="a_before"):
+        mdp.reward(cfg, z, z, z, z, a_now)
+    assert "action_rate_cost" not in mdp.MDPConfig().to_dict()
+
+
 @pytest.mark.slow
 def test_policy_step_of_a_position_only_agent():
     from srcp_jax import policy
