@@ -78,10 +78,8 @@ def build_parser():
     return ap
 
 
-def main(argv=None):
-    t0 = time.perf_counter()
-    ap = build_parser()
-    args = ap.parse_args(argv)
+def checked_variants(ap, args) -> list[str]:
+    """The --variants list with 'default' first; argparse errors for bad values."""
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
@@ -93,21 +91,11 @@ def main(argv=None):
             ap.error(f"--{k.replace('_', '-')} must be positive")
     if args.robot == "learned" and not os.path.exists(os.path.join(ROOT, args.learned_model, "config.json")):
         ap.error(f"--learned-model {args.learned_model}: no coarse simulator there (experiments/fit_dynamics.py)")
-    work = os.path.abspath(args.runs_dir)
-    out = os.path.abspath(args.out or os.path.join(work, "results"))
-    os.makedirs(os.path.join(out, "eval"), exist_ok=True)
-    os.makedirs(os.path.join(work, "logs"), exist_ok=True)
-    learned = os.path.join(ROOT, args.learned_model) if args.robot == "learned" else None
+    return variants
 
-    # baseline on the training robot (training trajectories) for time-to-2x
-    from srcp_jax import trajectories as trj
 
-    trj.standard_set("test", cache_dir=args.cache_dir)
-    base_spec = {"n": 20, "cache_dir": args.cache_dir, "hidden_seed": 0, "payload": 0.0, "controller": "id",
-                 "learned_model": learned, "plot_index": -1}  # no Fig. 3 logs in the ablation JSON
-    base = evaluate_spec(dict(base_spec, n=args.test_n))
-    base_sum = base["sum_error_1e-2rad"]
-
+def train_variants(args, variants, work, learned, base_sum, say) -> None:
+    """Online runs of every variant and seed (finished ones reused), --jobs in parallel."""
     jobs, reused = [], []
     for v in variants:
         for s in range(args.seeds):
@@ -126,9 +114,6 @@ def main(argv=None):
             else:
                 jobs.append((v, s, rd, cmd, os.path.join(work, "logs", f"{v}_s{s}.log")))
 
-    def say(msg):
-        print(f"[{time.perf_counter() - t0:5.0f} s] {msg}", flush=True)
-
     say(f"baseline Σ on the training robot {base_sum:.2f}; {len(jobs)} runs of {args.episodes} episodes, "
         f"{args.jobs} in parallel, logs in {os.path.join(work, 'logs')}"
         + (f"; reusing {len(reused)} finished runs in {work}: {', '.join(reused)}" if reused else ""))
@@ -143,6 +128,10 @@ def main(argv=None):
             say(f"{v} seed {s}: {f.result():.0f} s")
     progress.close()
 
+
+def evaluate_variants(args, variants, work, out, base_spec, learned, say) -> dict:
+    """{name: evaluation JSON} of every variant's final policy (training robot; also the real robot
+    with --real-test-n and a learned training robot), reusing stored results of the same spec."""
     specs = []
     for v in variants:
         for s in range(args.seeds):
@@ -168,8 +157,11 @@ def main(argv=None):
         for sp, res in zip(todo, pool.map(evaluate_spec, todo)):
             provenance.write_json(os.path.join(out, "eval", sp["name"] + ".json"), res)
     ev = {sp["name"]: json.load(open(os.path.join(out, "eval", sp["name"] + ".json"))) for sp in specs}
-    base_real = ev.get("baseline_real", {}).get("sum_error_1e-2rad")
+    return ev
 
+
+def summarize_variants(args, variants, work, ev, base_sum, base_real):
+    """(per-variant summary, markdown table rows)."""
     rows, summary = [], {}
     for v in variants:
         per = [ev[f"{v}_s{s}_train_robot"] for s in range(args.seeds)]
@@ -197,15 +189,13 @@ def main(argv=None):
                     f"{(np.mean(reached) if reached else float('nan')):.0f} ({len(reached)}/{len(to2)}) | "
                     f"{e['vel_error_sum']:.2f} | {e['jerk']:.1f} | {e['fraction_at_bound']:.3f} | {e['aborts']:.1f} | "
                     + (f"{e['real_robot_zero_shot']['improvement_x']:.2f}x |" if "real_robot_zero_shot" in e else "- |"))
-    head = (f"Training robot: {args.robot}{' (' + args.learned_model + ')' if learned else ''}; {args.seeds} seeds x "
-            f"{args.episodes} trajectories from random init; baseline Σ {base_sum:.2f}, Σ vel. error "
-            f"{float(np.sum(base['per_joint_vel_error'])):.2f} rad/s (training robot, {args.test_n} "
-            f"test trajectories){'' if base_real is None else f'; real robot baseline Σ {base_real:.2f} ({args.real_test_n} test trajectories)'}\n\n"
-            "| variant | Σ error, 1e-2 rad (95% CI) | improvement | EE, cm | trajectories to 2x (runs reaching) | "
-            "Σ vel. error, rad/s | jerk RMS, rad/s³ | at bound | aborts/100 | real robot zero-shot |\n"
-            "|---|---|---|---|---|---|---|---|---|---|")
-    md = head + "\n" + "\n".join(rows)
-    open(os.path.join(out, "table.md"), "w").write(md + "\n")
+    return summary, rows
+
+
+def plot_variants(args, summary, work, out, base_sum) -> None:
+    """ablations.png: test-set bars with 95% CI and the training curves (skipped without matplotlib)."""
+    from srcp_jax.training import run_log
+
     try:
         import matplotlib
 
@@ -240,6 +230,44 @@ def main(argv=None):
         plt.close(fig)
     except ImportError:
         pass
+
+
+def main(argv=None):
+    t0 = time.perf_counter()
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    variants = checked_variants(ap, args)
+    work = os.path.abspath(args.runs_dir)
+    out = os.path.abspath(args.out or os.path.join(work, "results"))
+    os.makedirs(os.path.join(out, "eval"), exist_ok=True)
+    os.makedirs(os.path.join(work, "logs"), exist_ok=True)
+    learned = os.path.join(ROOT, args.learned_model) if args.robot == "learned" else None
+
+    def say(msg):
+        print(f"[{time.perf_counter() - t0:5.0f} s] {msg}", flush=True)
+
+    # baseline on the training robot (training trajectories) for time-to-2x
+    from srcp_jax import trajectories as trj
+
+    trj.standard_set("test", cache_dir=args.cache_dir)
+    base_spec = {"n": 20, "cache_dir": args.cache_dir, "hidden_seed": 0, "payload": 0.0, "controller": "id",
+                 "learned_model": learned, "plot_index": -1}  # no Fig. 3 logs in the ablation JSON
+    base = evaluate_spec(dict(base_spec, n=args.test_n))
+    base_sum = base["sum_error_1e-2rad"]
+    train_variants(args, variants, work, learned, base_sum, say)
+    ev = evaluate_variants(args, variants, work, out, base_spec, learned, say)
+    base_real = ev.get("baseline_real", {}).get("sum_error_1e-2rad")
+    summary, rows = summarize_variants(args, variants, work, ev, base_sum, base_real)
+    head = (f"Training robot: {args.robot}{' (' + args.learned_model + ')' if learned else ''}; {args.seeds} seeds x "
+            f"{args.episodes} trajectories from random init; baseline Σ {base_sum:.2f}, Σ vel. error "
+            f"{float(np.sum(base['per_joint_vel_error'])):.2f} rad/s (training robot, {args.test_n} "
+            f"test trajectories){'' if base_real is None else f'; real robot baseline Σ {base_real:.2f} ({args.real_test_n} test trajectories)'}\n\n"
+            "| variant | Σ error, 1e-2 rad (95% CI) | improvement | EE, cm | trajectories to 2x (runs reaching) | "
+            "Σ vel. error, rad/s | jerk RMS, rad/s³ | at bound | aborts/100 | real robot zero-shot |\n"
+            "|---|---|---|---|---|---|---|---|---|---|")
+    md = head + "\n" + "\n".join(rows)
+    open(os.path.join(out, "table.md"), "w").write(md + "\n")
+    plot_variants(args, summary, work, out, base_sum)
     provenance.write_json(os.path.join(out, "summary.json"), {
         "variants": summary, "baseline_sum_error_1e-2rad": base_sum, "baseline_real_sum_error_1e-2rad": base_real,
         "robot": args.robot, "wallclock_total_s": time.perf_counter() - t0,
