@@ -29,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--checkpoint", required=True, help="online-format ckpt/ directory")
     ap.add_argument("--name", required=True, help="folder name under --models")
     ap.add_argument("--models", default="models", help="(default: %(default)s)")
-    ap.add_argument("--eval", nargs="*", default=[], help="evaluation JSONs to ship beside it")
+    ap.add_argument("--eval", nargs="+", action="extend", default=[], help="evaluation JSONs to ship beside it")
     ap.add_argument("--description", default="", help="one line: what the policy is and how it was trained")
     a = ap.parse_args(argv)
     src = os.path.join(a.checkpoint, "latest")
