@@ -34,8 +34,11 @@ def test_every_config_round_trips_through_json(cfg):
 def test_to_dict_is_asdict_made_json_ready():
     cfg = sac.SACConfig()
     d = cfg.to_dict()
-    assert d == {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
+    # every field, except the options beyond the paper at their defaults (so the paper's hash holds)
+    assert d == {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()
+                 if k not in sac.OPTION_FIELDS}
     assert d["actor_hidden_sizes"] == [80, 80]
+    assert sac.SACConfig(actor_delay_updates=5).to_dict()["actor_delay_updates"] == 5
 
 
 @dataclasses.dataclass(frozen=True)
