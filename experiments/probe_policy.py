@@ -104,7 +104,21 @@ def main(argv=None):
     n_hold = int(round(args.static_hold_s / mdp_cfg.dt)) + 1
     tail = max(1, int(round(args.static_tail_s / mdp_cfg.dt)))
     holds = [probe.hold_reference(trajs.q[i, 0], n_hold) for i in range(args.static_poses)]
+    runs = run_robot(args, refs, holds, factory)
+    feedback, action_stats, checks, saturation = analyse_states(args, runs, fns, mdp_cfg, kind, agent)
+    tracking = tracking_errors(args, runs)
+    bias = bias_pass_through(args, runs, holds, tail)
+    out = assemble(args, name, kind, desc, mdp_cfg, trajs, feedback, saturation, bias, action_stats, tracking,
+                   checks, t_start)
+    path = f"{args.out.rstrip('/')}/{name}.json"
+    provenance.write_json(path, out)
+    _print_summary(out, args)
+    print(f"\nwrote {path} ({out['wallclock_s']:.0f} s)")
+    return out
 
+
+def run_robot(args, refs, holds, factory) -> dict:
+    """Per payload: the baseline and the law on the trajectories and the static holds (logs, traces)."""
     runs = {}
     for payload in args.payload:
         t0 = time.perf_counter()
@@ -116,9 +130,13 @@ def main(argv=None):
         runs[payload] = {"base": base_logs, "method": logs, "traces": traces, "hold_base": hb_logs, "hold": h_logs}
         print(f"{payload:g} kg: {len(refs)} trajectories + {len(holds)} static holds, baseline and law "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    return runs
 
-    ee = ev.EEKinematics()
-    feedback, action_stats, tracking, checks, saturation = {}, {}, {}, {}, {}
+
+def analyse_states(args, runs, fns, mdp_cfg, kind, agent):
+    """Per payload group: feedback derivatives, Δq-slot saturation, action statistics and the
+    consistency check of the u-function against the actions sent."""
+    feedback, action_stats, checks, saturation = {}, {}, {}, {}
     groups = {f"{p:g}kg": [p] for p in args.payload}
     if len(args.payload) > 1:
         groups["all"] = list(args.payload)
@@ -144,11 +162,18 @@ def main(argv=None):
         checks[gname] = {"max_abs_u_recorded_minus_u_fn": float(np.max(diff[ok])) if ok.any() else None,
                          "states_compared": int(ok.sum()),
                          "note": "u_fn re-evaluated on the recorded states (Δq slot not clipped) vs the u sent"}
-    for p in args.payload:
-        r = runs[p]
-        tracking[f"{p:g}kg"] = {
-            "baseline": ev.summarize([ev.episode_errors(lg, ee) for lg in r["base"]]),
-            "law": ev.summarize([ev.episode_errors(lg, ee) for lg in r["method"]])}
+    return feedback, action_stats, checks, saturation
+
+
+def tracking_errors(args, runs) -> dict:
+    ee = ev.EEKinematics()
+    return {f"{p:g}kg": {"baseline": ev.summarize([ev.episode_errors(lg, ee) for lg in runs[p]["base"]]),
+                         "law": ev.summarize([ev.episode_errors(lg, ee) for lg in runs[p]["method"]])}
+            for p in args.payload}
+
+
+def bias_pass_through(args, runs, holds, tail) -> dict:
+    """Pass-through of the trajectory bias, the static-hold bias and the payload (`probe.pass_through`)."""
 
     def errs(logs, tail_=None):
         return np.stack([probe.mean_signed_error(lg, tail_) for lg in logs])
@@ -180,7 +205,11 @@ def main(argv=None):
                 errs(runs[hi]["hold"], tail) - errs(runs[lo]["hold"], tail),
                 errs(runs[hi]["hold_base"], tail) - errs(runs[lo]["hold_base"], tail))
         bias["payloads_kg"] = [lo, hi]
+    return bias
 
+
+def assemble(args, name, kind, desc, mdp_cfg, trajs, feedback, saturation, bias, action_stats, tracking, checks,
+             t_start) -> dict:
     config = {"kind": kind, "law": desc, "mdp_config": mdp_cfg.to_dict(), "mdp_config_hash": mdp_cfg.config_hash(),
               "controller": ctl.ControllerConfig().to_dict(), "n": args.n, "payloads": args.payload,
               "static_poses": args.static_poses, "static_hold_s": args.static_hold_s,
@@ -213,10 +242,6 @@ def main(argv=None):
            **provenance.provenance(config, {"hidden_seed": args.hidden_seed, "robot_noise_seed": 0,
                                             "sample_seed": args.sample_seed,
                                             "trajectory_seed": trajs.metadata.get("seed")})}
-    path = f"{args.out.rstrip('/')}/{name}.json"
-    provenance.write_json(path, out)
-    _print_summary(out, args)
-    print(f"\nwrote {path} ({out['wallclock_s']:.0f} s)")
     return out
 
 

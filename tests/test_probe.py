@@ -163,3 +163,18 @@ def test_recording_corrector_q_only_policy(agent):
     assert u.shape == (5, 7)
     np.testing.assert_allclose(u, tr["u"][:, :7], atol=1e-6)  # the q part is the policy's u
     np.testing.assert_allclose(tr["u"][:, 7:], 0.5)  # no velocity correction
+
+
+@pytest.mark.slow
+def test_probe_script_reports_the_pi_gains(tmp_path):
+    """experiments/probe_policy.py end to end on the PI law: with I(t) held, ∂a_q/∂Δq is -k_p."""
+    import runpy
+    from pathlib import Path
+
+    mod = runpy.run_path(str(Path(__file__).resolve().parents[1] / "experiments" / "probe_policy.py"),
+                         run_name="probe_policy")
+    out = mod["main"](["--pi", "0.4", "0.3", "--n", "1", "--static-poses", "1", "--out", str(tmp_path)])
+    fb = out["feedback"]["all"]
+    np.testing.assert_allclose(fb["hold_integral"]["d_aq_d_dq"]["median"], -0.4, atol=1e-5)
+    np.testing.assert_allclose(fb["hold_previous_integral"]["d_aq_d_dq"]["median"], -0.7, atol=1e-5)
+    assert (tmp_path / "pi_kp0.4_ki0.3.json").exists() and set(out["tracking_validation"]) == {"0kg", "0.9kg"}
