@@ -84,3 +84,19 @@ def test_scripts_do_not_edit_sys_path():
         [str(p.relative_to(ROOT)) for d in ("experiments", "benchmarks") for p in (ROOT / d).glob("*.py")]
     offenders = [f for f in files if "sys.path.insert" in (ROOT / f).read_text()]
     assert not offenders, offenders
+
+
+def test_console_scripts_name_script_mains():
+    """Every [project.scripts] command names experiments/<script>.py and a main(argv=None) in it."""
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {"srcp-reproduce", "srcp-evaluate", "srcp-online", "srcp-pretrain"} <= set(scripts)
+    for cmd, target in scripts.items():
+        module, func = target.split(":")
+        pkg, name = module.split(".")
+        assert pkg == "experiments", cmd
+        assert f"def {func}(argv=None)" in (ROOT / "experiments" / f"{name}.py").read_text(), cmd
+    r = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0 and "--controller" in r.stdout, r.stderr[-500:]
