@@ -5,9 +5,9 @@ and, optionally, the zero-shot real-robot evaluation of its checkpoint (experime
     python benchmarks/pretrain_summary.py --run runs/gpu_pretrain_2/pretrain \\
         --zero-shot results/pretrain_zero_shot/policy_eval.json --out benchmarks/results/pretrain.json
 
-Rows (one per run): device, seeds, num_envs, wallclock_s (including compile, to the first
-evaluation where the mean over seeds reached 2x and 3x the baseline on the MJX nominal model;
-null if never), compile_s, improvement_x (final, mean over seeds, and per seed), curve (env steps,
+Rows (one per run): device, seeds, num_envs, wallclock_s (including compile, summed over the
+calls of a resumed run, to the first evaluation where the mean over seeds reached 2x, 3x and 4x
+the baseline on the MJX nominal model, and where the best seed reached 3x and 4x; null if never), compile_s, improvement_x (final, mean over seeds, and per seed), curve (env steps,
 wall s, per-seed improvement), zero_shot_real_improvement_x (test set, payload 0 / 0.9).
 
 Rows already in --out whose `source` is not one of this call's --run are kept (the run folders of
@@ -28,19 +28,23 @@ from srcp_jax import provenance
 def row_of(run: str, zero_shot: str | None) -> dict:
     s = json.load(open(os.path.join(run, "summary.json")))
     evals = [json.loads(line) for line in open(os.path.join(run, "evals.jsonl")) if line.strip()]
-    curve = [{"env_steps": e["env_steps"], "wall_s": e["wall_s"], "improvement_x": e["per_seed"]["eval/improvement_x"],
+    # wall_s counts from the first call of a resumed run (`wall_s_cumulative`; older runs: wall_s)
+    curve = [{"env_steps": e["env_steps"], "wall_s": e.get("wall_s_cumulative", e["wall_s"]),
+              "improvement_x": e["per_seed"]["eval/improvement_x"],
               "joint_err_sum_1e2rad": e["per_seed"]["eval/joint_err_sum_1e2rad"]} for e in evals]
 
-    def first(x):
+    def first(x, agg=np.mean):
         for c in curve:
-            if np.mean(c["improvement_x"]) >= x:
+            if agg(c["improvement_x"]) >= x:
                 return c["wall_s"]
         return None
 
     cfg = s.get("config", {})
     pcfg = cfg.get("pretrain", {}) if isinstance(cfg, dict) else {}
     row = {"device": s["device"], "seeds": len(curve[-1]["improvement_x"]), "num_envs": pcfg.get("num_envs"),
-           "wallclock_s": {"to_2x": first(2.0), "to_3x": first(3.0), "total": s["wallclock_s"]},
+           "wallclock_s": {"to_2x": first(2.0), "to_3x": first(3.0), "to_4x": first(4.0),
+                           "best_seed_to_3x": first(3.0, np.max), "best_seed_to_4x": first(4.0, np.max),
+                           "total": s.get("wallclock_cumulative_s", s["wallclock_s"])},
            "compile_s": s["compile_s"], "improvement_x": float(np.mean(curve[-1]["improvement_x"])),
            "improvement_x_per_seed": curve[-1]["improvement_x"], "env_steps_per_seed": s["env_steps_per_seed"],
            "randomize": (cfg.get("env", {}) or {}).get("randomize") if isinstance(cfg, dict) else None,
