@@ -1,7 +1,7 @@
 """Merge the JSON files of one `benchmarks/env_throughput.py` run (e.g. the parts written by
 `benchmarks/gpu_env_suite.sh` on the device) into `benchmarks/results/env_throughput.json`.
 
-    python benchmarks/merge_throughput.py --run h100_session9 /path/to/a_full_lean.json /path/to/b_phys.json
+    python benchmarks/merge_throughput.py --run h100_<commit> /path/to/a_full_lean.json /path/to/b_phys.json
 
 The results file is a list of rows (the issue's format). Each merged row carries its run's name
 (`run`), the part file it came from (`part`) and that part's provenance (git commit, packages,
@@ -23,7 +23,7 @@ from srcp_jax import provenance
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", required=True, help="name of this run, e.g. h100_session9")
+    ap.add_argument("--run", required=True, help="name of this run, e.g. h100_<commit>")
     ap.add_argument("--into", default="benchmarks/results/env_throughput.json")
     ap.add_argument("--allow-dirty", action="store_true", help="accept parts recorded from an uncommitted tree")
     ap.add_argument("parts", nargs="+")
