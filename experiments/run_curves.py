@@ -16,7 +16,7 @@ import argparse
 import json
 import os
 
-from srcp_jax import cli, mdp, provenance
+from srcp_jax import agent_io, cli, mdp, provenance
 from srcp_jax.agents import sac
 
 EVAL_KEYS = ("episode", "sum_error_1e-2rad", "ee_error_cm", "vel_error_sum", "jerk_rms", "aborts", "n")
@@ -33,9 +33,7 @@ def read_run(path: str) -> dict:
     if not os.path.isfile(evals_p):
         raise ValueError(f"{path}: no evals.jsonl (not an online run directory?)")
     evals = [json.loads(line) for line in open(evals_p) if line.strip()]
-    ckpt = os.path.join(path, "ckpt")
-    latest = open(os.path.join(ckpt, "latest")).read().strip()
-    state = json.load(open(os.path.join(ckpt, latest, "state.json")))
+    _, state = agent_io.read_online_state(path)
     cfgs = state["configs"]
     summ_p = os.path.join(path, "summary.json")
     summ = json.load(open(summ_p)) if os.path.isfile(summ_p) else None
@@ -65,7 +63,7 @@ def main(argv=None):
             ap.error(f"{item!r}: give LABEL=RUN_DIR")
         try:
             runs[label] = read_run(path)
-        except (OSError, ValueError, KeyError) as e:
+        except (OSError, ValueError, KeyError, agent_io.CheckpointError) as e:
             ap.error(cli.one_line(e))
     out = {"runs": runs, "note": "validation set (first n trajectories), the policy's mode, hidden seed of the run's robot",
            **provenance.provenance({"runs": {k: v["options"] for k, v in runs.items()}}, {})}

@@ -282,9 +282,9 @@ class OnlineFiles(NamedTuple):
     acting_params: Any
 
 
-def read_online(path) -> OnlineFiles:
-    """The latest online checkpoint of `path` (a run directory or its `ckpt/`); clear errors on
-    missing or corrupt files. The OnlineConfig stays a dict (`state['configs']['online']`)."""
+def read_online_state(path) -> tuple[Path, dict]:
+    """(step directory, state.json) of the latest online checkpoint of `path` (a run directory or
+    its `ckpt/`) without loading the agent; CheckpointError on a missing, corrupt or foreign one."""
     p = Path(path)
     root = p if (p / "latest").is_file() else online_ckpt_dir(p)
     latest = root / "latest"
@@ -293,8 +293,18 @@ def read_online(path) -> OnlineFiles:
     d = root / latest.read_text().strip()
     try:
         state = json.loads((d / "state.json").read_text())
-        if state.get("format") != ONLINE_FORMAT:
-            raise CheckpointError(f"{d}: not an online checkpoint (format {state.get('format')!r})")
+    except Exception as e:
+        raise CheckpointError(f"corrupt online checkpoint {d}: {type(e).__name__}: {e}") from None
+    if state.get("format") != ONLINE_FORMAT:
+        raise CheckpointError(f"{d}: not an online checkpoint (format {state.get('format')!r})")
+    return d, state
+
+
+def read_online(path) -> OnlineFiles:
+    """The latest online checkpoint of `path` (a run directory or its `ckpt/`); clear errors on
+    missing or corrupt files. The OnlineConfig stays a dict (`state['configs']['online']`)."""
+    d, state = read_online_state(path)
+    try:
         sac_cfg = sac.SACConfig.from_dict(state["configs"]["sac"])
         mdp_cfg = mdp.MDPConfig.from_dict(state["configs"]["mdp"])
         with np.load(d / "agent.npz") as f:

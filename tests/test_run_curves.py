@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from srcp_jax import mdp
+from srcp_jax.agent_io import ONLINE_FORMAT
 from srcp_jax.agents import sac
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,7 +18,8 @@ def _run(path: Path, finished: bool):
     (path / "ckpt" / "latest").write_text("ep_000002")
     cfgs = {"sac": sac.SACConfig(actor_head_init="zeros").to_dict(), "mdp": mdp.MDPConfig(base_kp=0.4).to_dict(),
             "online": {"episodes": 5, "seed": 3}}
-    (path / "ckpt" / "ep_000002" / "state.json").write_text(json.dumps({"episode": 2, "configs": cfgs, "info": {}}))
+    (path / "ckpt" / "ep_000002" / "state.json").write_text(json.dumps({"format": ONLINE_FORMAT, "episode": 2, "configs": cfgs,
+                                                                          "info": {}}))
     rows = [{"episode": 0, "sum_error_1e-2rad": 2.0, "ee_error_cm": 0.5, "aborts": 0, "n": 4},
             {"episode": 2, "sum_error_1e-2rad": 1.5, "ee_error_cm": 0.4, "aborts": 0, "n": 4}]
     (path / "evals.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
