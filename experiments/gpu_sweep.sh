@@ -5,9 +5,9 @@
 #   RESUME=runs/sweep1 ... : continue each variant from <RESUME>/<variant>.tar.gz of an earlier call
 #                            (its checkpoint without replay, and its evals.jsonl / summary.json)
 # Writes $OUT/<variant>.tar.gz (pretrain/{summary.json,evals.jsonl,metrics.csv}, log.txt, agents/,
-# ck/ = the latest checkpoint without replay) and $OUT/sweep.json (the last eval of each variant);
-# few files, because a device call returns at most 8. Prints one line per variant last
-# (validation Σ and improvement on the nominal MJX env; cumulative wall-clock over resumed calls).
+# ck/ = the latest checkpoint without replay) and $OUT/sweep.json (experiments/sweep_report.py:
+# per variant and seed the validation curve, the final Σ and the first cumulative wall-clock at
+# 2x / 3x / 4x); few files, because a device call returns at most 8. Prints its table last.
 # NO_WHEELS=1 skips installing .whl/ (a machine that has MuJoCo); ENVKIND=toy tests the script on a CPU.
 set -uo pipefail
 [ -n "${NO_WHEELS:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1
@@ -50,20 +50,4 @@ for n in "${NAMES[@]}"; do
   tar -C "$W/$n" -czf "$OUT/$n.tar.gz" .
   grep -v "Failed to import" "$W/$n/log.txt" | tail -3
 done
-python3 - "$W" "$OUT/sweep.json" "${NAMES[@]}" <<'PY'
-import json, sys, os
-work, dest, names = sys.argv[1], sys.argv[2], sys.argv[3:]
-table = {}
-for n in names:
-    p = os.path.join(work, n, "pretrain", "evals.jsonl")
-    rows = [json.loads(l) for l in open(p)] if os.path.exists(p) else []
-    wall = lambda r: r.get("wall_s_cumulative", r["wall_s"])
-    first = {x: next(((r["env_steps"], round(wall(r))) for r in rows
-                      if max(r["per_seed"]["eval/improvement_x"]) >= x), None) for x in (2.0, 3.0, 4.0)}
-    table[n] = {"last": rows[-1] if rows else None, "first_seed_reaching": {f"{x:g}x": v for x, v in first.items()}}
-    for r in rows[-1:]:
-        ps = r["per_seed"]
-        print(f"{n:16s} steps {r['env_steps']:>9d} wall {wall(r):6.0f}s  Σ {['%.2f' % x for x in ps['eval/joint_err_sum_1e2rad']]}  x {['%.2f' % x for x in ps['eval/improvement_x']]}")
-    print(f"{n:16s} first eval with a seed >= 2x/3x/4x (steps, cumulative wall s): {first[2.0]} {first[3.0]} {first[4.0]}")
-json.dump(table, open(dest, "w"), indent=1)
-PY
+python3 experiments/sweep_report.py --sweep "$W" --out "$OUT/sweep.json"

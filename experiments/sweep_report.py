@@ -29,10 +29,12 @@ def read_variant(path: str) -> dict:
     summ = json.load(open(summ_p)) if os.path.exists(summ_p) else {}
     seeds = summ.get("seeds") or list(range(len(rows[0]["per_seed"]["eval/improvement_x"]))) if rows else []
     out = {"seeds": seeds, "configs": summ.get("configs"), "overrides": summ.get("overrides"),
-           "compile_s": summ.get("compile_s"), "wallclock_s": summ.get("wallclock_s"),
+           "compile_s": summ.get("compile_s"),
+           "wallclock_s": summ.get("wallclock_cumulative_s", summ.get("wallclock_s")),
            "git_commit": summ.get("git_commit"), "device": summ.get("device"), "per_seed": []}
     for i, s in enumerate(seeds):
-        curve = [{"env_steps": r["env_steps"], "wall_s": round(r["wall_s"], 1),
+        # wall-clock since the first call of a resumed run (`wall_s_cumulative`; older runs: wall_s)
+        curve = [{"env_steps": r["env_steps"], "wall_s": round(r.get("wall_s_cumulative", r["wall_s"]), 1),
                   "sum_1e2rad": r["per_seed"]["eval/joint_err_sum_1e2rad"][i],
                   "improvement_x": r["per_seed"]["eval/improvement_x"][i]} for r in rows]
         first = {f"{k}x": next((c["wall_s"] for c in curve if c["improvement_x"] >= k), None) for k in (2, 3, 4)}
