@@ -314,3 +314,23 @@ def test_random_payload_robot_hangs_a_new_mass_before_each_episode():
     assert RandomPayloadRobot(make, 0.0, 1.5, seed=3).payloads == []  # the stream restarts per instance
     with pytest.raises(ValueError, match="payload range"):
         RandomPayloadRobot(make, 1.0, 0.5)
+
+
+def test_actor_prior_weight_adds_the_pull_of_the_beta_mean_toward_half():
+    cfg0 = sac.SACConfig(action_size=7, beta_param_scale=300.0)
+    cfg = sac.SACConfig(action_size=7, beta_param_scale=300.0, actor_prior_weight=2.0)
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg0)
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (4, 112))
+    key = jax.random.PRNGKey(2)
+    l0, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, cfg0)
+    l1, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, cfg)
+    m = sac.apply_policy(cfg0, agent.actor_params, obs).mean()
+    assert float(l1 - l0) == pytest.approx(2.0 * float(jnp.mean(jnp.sum((m - 0.5) ** 2, axis=-1))), rel=1e-4)
+    # a zero actor head has mean exactly 0.5: the pull adds nothing
+    z = sac.create_agent(jax.random.PRNGKey(0), sac.SACConfig(action_size=7, actor_head_init="zeros"))
+    lz0, _ = sac.actor_loss(z.actor_params, z.critic_params, 0.1, obs, key, cfg0)
+    lz1, _ = sac.actor_loss(z.actor_params, z.critic_params, 0.1, obs, key, cfg)
+    assert float(lz1) == float(lz0)
+    assert "actor_prior_weight" not in sac.SACConfig().to_dict()
+    with pytest.raises(ValueError, match="actor_prior_weight"):
+        sac.SACConfig(actor_prior_weight=-1.0)

@@ -101,6 +101,9 @@ class SACConfig(configs.Config):
     # Option beyond the paper: the actor and the temperature stay fixed for the first this many
     # updates while the critic learns the initial policy's values (a critic warm-up).
     actor_delay_updates: int = 0
+    # Option beyond the paper: the actor loss adds this weight x sum_d (m_d - 0.5)^2, m the Beta mean
+    # (a tanh-Gaussian's mode), a pull toward u = 0.5: no correction, with a residual MDP the base law.
+    actor_prior_weight: float = 0.0
     # The loops' data flow (batch size, replay capacity, learning starts, utd) is theirs:
     # `training.online_state.OnlineConfig`, `training.pretrain.PretrainConfig`.
 
@@ -137,7 +140,7 @@ class SACConfig(configs.Config):
         return configs.from_dict(cls, d, legacy=LEGACY_FIELDS)
 
 
-OPTION_FIELDS = ("actor_head_init", "actor_delay_updates")
+OPTION_FIELDS = ("actor_head_init", "actor_delay_updates", "actor_prior_weight")
 
 
 # Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
@@ -181,6 +184,9 @@ def _range_error(cfg: SACConfig):
     d = cfg.actor_delay_updates
     if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
         return f"SACConfig.actor_delay_updates must be an integer >= 0, got {d!r}"
+    w = cfg.actor_prior_weight
+    if isinstance(w, bool) or not (np.isfinite(w) and w >= 0):
+        return f"SACConfig.actor_prior_weight must be a finite number >= 0, got {w!r}"
     if cfg.lr_max < cfg.lr_min:
         return f"SACConfig.lr_max must be >= lr_min ({cfg.lr_min:g}), got {cfg.lr_max!r}"
     if cfg.target_entropy is not None and not np.isfinite(cfg.target_entropy):
@@ -324,14 +330,19 @@ def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch:
 
 
 def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig):
-    """mean_b [alpha * log pi(u|s) - min_i Q_i(s, u)], u ~ pi(.|s) reparameterised."""
+    """mean_b [alpha * log pi(u|s) - min_i Q_i(s, u)], u ~ pi(.|s) reparameterised; plus
+    `actor_prior_weight` * mean_b sum_d (m_d(s) - 0.5)^2 when that option is on (SACConfig)."""
     b = obs.shape[0]
     chex.assert_shape(obs, (b, cfg.obs_size))
-    u, log_prob = apply_policy(cfg, actor_params, obs).sample_and_log_prob(key)
+    dist = apply_policy(cfg, actor_params, obs)
+    u, log_prob = dist.sample_and_log_prob(key)
     chex.assert_shape(u, (b, cfg.action_size))
     chex.assert_shape(log_prob, (b,))
     q = jnp.min(apply_critic(cfg, critic_params, obs, u), axis=0)
     loss = jnp.mean(alpha * log_prob - q)
+    if cfg.actor_prior_weight > 0:
+        m = dist.mean() if cfg.policy == "beta" else dist.mode()
+        loss = loss + cfg.actor_prior_weight * jnp.mean(jnp.sum(jnp.square(m - 0.5), axis=-1))
     return loss, {"log_prob": log_prob}
 
 
