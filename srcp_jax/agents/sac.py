@@ -160,7 +160,8 @@ _POSITIVE_FLOATS = ("beta_param_scale", "init_temperature", "target_entropy_conc
 # field -> (low, high, low inclusive, high inclusive)
 _INTERVALS = {"discount": (0.0, 1.0, True, False), "tau": (0.0, 1.0, False, True),
               "beta_param_min": (0.0, 1.0, False, True), "sample_eps": (0.0, 0.5, False, False),
-              "adam_b1": (0.0, 1.0, True, False), "adam_b2": (0.0, 1.0, True, False)}
+              "adam_b1": (0.0, 1.0, True, False), "adam_b2": (0.0, 1.0, True, False),
+              "actor_prior_weight": (0.0, float("inf"), True, False)}
 
 
 def _range_error(cfg: SACConfig):
@@ -184,9 +185,6 @@ def _range_error(cfg: SACConfig):
     d = cfg.actor_delay_updates
     if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
         return f"SACConfig.actor_delay_updates must be an integer >= 0, got {d!r}"
-    w = cfg.actor_prior_weight
-    if isinstance(w, bool) or not (np.isfinite(w) and w >= 0):
-        return f"SACConfig.actor_prior_weight must be a finite number >= 0, got {w!r}"
     if cfg.lr_max < cfg.lr_min:
         return f"SACConfig.lr_max must be >= lr_min ({cfg.lr_min:g}), got {cfg.lr_max!r}"
     if cfg.target_entropy is not None and not np.isfinite(cfg.target_entropy):
