@@ -27,6 +27,8 @@ V[plus_c150]="$PLUS --override sac.target_entropy_concentration=150 --override e
 V[plus_resid]="$PLUS --override sac.target_entropy_concentration=50 --override env.payload_kg=0,1.5 --override mdp.base_kp=0.4 --override mdp.base_ki=0.3 --override mdp.residual_scale=0.3 --override sac.actor_head_init=zeros"
 # the same with the pull toward the base law and wider exploration that worked on the robot
 V[plus_resid_prior]="$PLUS --override sac.target_entropy_concentration=20 --override env.payload_kg=0,1.5 --override mdp.base_kp=0.4 --override mdp.base_ki=0.3 --override mdp.residual_scale=0.3 --override sac.actor_head_init=zeros --override sac.actor_prior_weight=3"
+# the same without a payload in pretraining (so the "unseen payload" claim can be judged)
+V[plus_resid_prior_nopayload]="$PLUS --override sac.target_entropy_concentration=20 --override mdp.base_kp=0.4 --override mdp.base_ki=0.3 --override mdp.residual_scale=0.3 --override sac.actor_head_init=zeros --override sac.actor_prior_weight=3"
 NAMES=("$@"); [ ${#NAMES[@]} -eq 0 ] && NAMES=(paper plus plus_nopayload plus_resid)
 FRAC=$(python3 -c "print(min(0.9, 0.92 / ${#NAMES[@]}))")
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
