@@ -1,0 +1,209 @@
+"""Distil ILC (the privileged teacher) into a reference-correction policy by behaviour cloning
+(srcp_jax/distill.py), on TRAINING trajectories only; the result is a policy checkpoint for
+experiments/evaluate.py --policy and experiments/online.py --init-checkpoint.
+
+    python experiments/distill_ilc.py --train-n 100 --out runs/distill_ilc
+    python experiments/evaluate.py --policy runs/distill_ilc/ckpt --trajectories test --payload 0 0.9
+
+Per training trajectory and --payload: ILC (10 iterations) in the policy's raw-action space on the
+CPU real robot at --hidden-seed (`distill.ilc_tape`: every execution goes through the policy's
+own action path); the scored execution's states and actions are the teacher's data. The teacher data
+go to <out>/teacher.npz after every --save-every trajectories (a rerun with the same settings
+continues from it; other settings are refused, nothing is overwritten). Then Adam on the Beta
+log-likelihood of the tape (the last --holdout trajectories held out, their loss and mode error
+reported), the actor saved as an online checkpoint <out>/ckpt (episode 0, a fresh critic), and
+the student's mode checked on --validation-n validation trajectories against the vendor baseline.
+<out>/distill.json: the teacher's Σ errors (execution 0 and the scored one), the BC losses, the validation check,
+provenance.
+
+Configs: the SRCP+ options are the defaults here (mdp.correct_velocity=false,
+sac.beta_param_scale=300, mdp.err_scale_mult=2); --override sac.* / mdp.* / bc.* / ilc.* change
+them (mdp.* must keep velocity corrections off; ILCConfig's lead, gain_q, q_cutoff_hz, bound_scale,
+iterations and abort_gain_factor apply, its velocity settings do not).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srcp_jax import cli
+from srcp_jax import controller as ctl
+from srcp_jax import distill
+from srcp_jax import evaluation as ev
+from srcp_jax import ilc
+from srcp_jax import mdp
+from srcp_jax import policy as policy_lib
+from srcp_jax import provenance
+from srcp_jax import real_robot as rr
+from srcp_jax import trajectories as tr
+from srcp_jax.agents import sac
+from srcp_jax.cli import non_negative_float, non_negative_int, one_line, positive_int
+from srcp_jax.training import online_state as ost
+
+SRCP_PLUS = ("mdp.correct_velocity=false", "sac.beta_param_scale=300", "mdp.err_scale_mult=2")
+
+
+def build_parser():
+    ap = cli.OneLineErrorParser(description=__doc__, formatter_class=cli.HelpFormatter)
+    ap.add_argument("--train-n", type=positive_int, default=100, help="training trajectories taught by ILC")
+    ap.add_argument("--payload", type=non_negative_float, nargs="+", default=[0.0],
+                    help="payloads (kg) the teacher runs at (each training trajectory at each)")
+    ap.add_argument("--hidden-seed", type=int, default=0, help="the robot the teacher practises on")
+    ap.add_argument("--holdout", type=non_negative_int, default=10, help="trajectories held out of BC")
+    ap.add_argument("--validation-n", type=non_negative_int, default=20, help="validation check (0: skip)")
+    ap.add_argument("--save-every", type=positive_int, default=5, help="teacher data written every N trajectories")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                    help="sac.*, mdp.*, bc.* (BCConfig), ilc.* (ILCConfig) fields")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="trajectory-set cache")
+    return ap
+
+
+def configs(ap, overrides):
+    try:
+        cfgs, applied = cli.apply_overrides([*SRCP_PLUS, *overrides],
+                                            {"sac": sac.SACConfig(), "mdp": mdp.MDPConfig(), "bc": distill.BCConfig(),
+                                             "ilc": ilc.ILCConfig()})
+        distill.check_mdp(cfgs["mdp"])
+    except ValueError as e:
+        ap.error(one_line(e))
+    cfgs["sac"] = dataclasses.replace(cfgs["sac"], action_size=mdp.action_dim(cfgs["mdp"]))
+    return cfgs, applied
+
+
+def _settings(args, cfgs) -> dict:
+    """What the teacher data depend on (a rerun must match to continue from teacher.npz)."""
+    return {"hidden_seed": args.hidden_seed, "payloads": [float(p) for p in args.payload],
+            "ilc": cfgs["ilc"].to_dict(), "mdp_config_hash": cfgs["mdp"].config_hash()}
+
+
+def load_teacher(path, settings):
+    if not os.path.exists(path):
+        return {"episodes": [], "obs": [], "u": []}
+    z = np.load(path, allow_pickle=False)
+    import json
+
+    meta = json.loads(str(z["meta"]))
+    if meta["settings"] != settings:
+        raise SystemExit(f"error: {path} holds teacher data of other settings ({meta['settings']}); "
+                         "use another --out")
+    ep = meta["episodes"]
+    cut = np.cumsum([0] + [e["n_steps"] for e in ep])
+    return {"episodes": ep, "obs": [z["obs"][a:b] for a, b in zip(cut[:-1], cut[1:])],
+            "u": [z["u"][a:b] for a, b in zip(cut[:-1], cut[1:])]}
+
+
+def save_teacher(path, data, settings):
+    import json
+
+    tmp = provenance.temp_path(path)
+    np.savez(tmp, obs=np.concatenate(data["obs"]).astype(np.float32), u=np.concatenate(data["u"]).astype(np.float32),
+             meta=json.dumps({"settings": settings, "episodes": data["episodes"]}))
+    os.replace(tmp, path)
+
+
+def robot(hidden_seed, kg):
+    return rr.RealRobot(hidden_seed=hidden_seed, payload_kg=kg, controller=ctl.ControllerConfig())
+
+
+def collect(args, cfgs, trajs, path, settings):
+    data = load_teacher(path, settings)
+    done = {(e["traj"], e["payload_kg"]) for e in data["episodes"]}
+    todo = [(i, kg) for i in range(args.train_n) for kg in args.payload if (i, kg) not in done]
+    t0 = time.time()
+    for k, (i, kg) in enumerate(todo):
+        L = int(trajs.lengths[i])
+        q, qd = trajs.q[i, :L], trajs.qd[i, :L]
+        u, tape, tlog, sums = distill.ilc_tape(cfgs["mdp"], lambda: robot(args.hidden_seed, kg), q, qd, cfgs["ilc"])
+        n = tlog.n_reached - 1  # steps whose action was sent
+        data["obs"].append(np.stack(tape.obs)[:n])
+        data["u"].append(u[:n])
+        data["episodes"].append({"traj": i, "payload_kg": kg, "n_steps": n, "ilc_sum_error": 100 * sums[-1],
+                                 "baseline_sum_error": 100 * sums[0], "ilc_aborted": bool(tlog.aborted)})
+        if (k + 1) % args.save_every == 0 or k + 1 == len(todo):
+            save_teacher(path, data, settings)
+            e = data["episodes"][-1]
+            print(f"teacher {len(data['episodes'])}/{args.train_n * len(args.payload)}: traj {i} at {kg:g} kg, "
+                  f"execution 0 {e['baseline_sum_error']:.2f}, ILC {e['ilc_sum_error']:.2f} "
+                  f"({time.time() - t0:.0f} s)", flush=True)
+    return data
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    cfgs, applied = configs(ap, args.override)
+    if args.holdout >= args.train_n:
+        ap.error(f"--holdout {args.holdout} must be below --train-n {args.train_n}")
+    os.makedirs(args.out, exist_ok=True)
+    t_start = time.time()
+    settings = _settings(args, cfgs)
+    trajs = tr.standard_set("train", n=max(args.train_n, 1000), cache_dir=args.cache_dir)
+    data = collect(args, cfgs, trajs, os.path.join(args.out, "teacher.npz"), settings)
+
+    ep = [e for e in data["episodes"] if e["traj"] < args.train_n]
+    fit_idx = [k for k, e in enumerate(ep) if e["traj"] < args.train_n - args.holdout]
+    hold_idx = [k for k, e in enumerate(ep) if e["traj"] >= args.train_n - args.holdout]
+    cat = lambda key, idx: jnp.asarray(np.concatenate([data[key][k] for k in idx]))  # noqa: E731
+    obs_fit, u_fit = cat("obs", fit_idx), cat("u", fit_idx)
+    sac_cfg, bc_cfg = cfgs["sac"], cfgs["bc"]
+    agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
+    t0 = time.time()
+    params, losses = distill.bc_train(agent.actor_params, obs_fit, u_fit, sac_cfg=sac_cfg, bc_cfg=bc_cfg)
+    losses = np.asarray(losses)
+    bc_s = time.time() - t0
+    report = {"fit_transitions": int(obs_fit.shape[0]), "loss_first_100": float(losses[:100].mean()),
+              "loss_last_100": float(losses[-100:].mean()), "wall_s": bc_s,
+              "fit_mode_error_u": np.asarray(distill.mode_error(params, sac_cfg, obs_fit, u_fit)).tolist()}
+    if hold_idx:
+        obs_h, u_h = cat("obs", hold_idx), cat("u", hold_idx)
+        report.update(holdout_transitions=int(obs_h.shape[0]),
+                      holdout_loss=float(distill.bc_loss(params, sac_cfg, obs_h, u_h, bc_cfg.u_eps)),
+                      holdout_mode_error_u=np.asarray(distill.mode_error(params, sac_cfg, obs_h, u_h)).tolist(),
+                      holdout_zero_correction_error_u=np.asarray(jnp.mean(jnp.abs(u_h - 0.5), axis=0)).tolist())
+    print(f"BC: {bc_cfg.steps} steps in {bc_s:.0f} s, loss {report['loss_first_100']:.2f} -> {report['loss_last_100']:.2f}; "
+          f"held-out mode error {np.mean(report.get('holdout_mode_error_u', [np.nan])):.4f} (zero correction "
+          f"{np.mean(report.get('holdout_zero_correction_error_u', [np.nan])):.4f})", flush=True)
+
+    agent = agent.replace(actor_params=params)
+    st = ost.OnlineState(agent=agent, acting_params=params, episode=0, transitions=0, updates=0, robot_time_s=0.0,
+                         eval_robot_time_s=0.0, wall_s=time.time() - t_start, sac_cfg=sac_cfg, mdp_cfg=cfgs["mdp"],
+                         ocfg=ost.OnlineConfig(), info={"init": "distilled from ILC", "distill": settings,
+                                                        "train_n": args.train_n})
+    ckpt = ost.save_checkpoint(args.out, st, keep=1)
+
+    check = None
+    if args.validation_n:
+        val = tr.standard_set("validation", n=args.validation_n, cache_dir=args.cache_dir)
+        base = ev.evaluate_set(lambda: robot(args.hidden_seed, 0.0), val, keep_logs=0)[0]
+        stud = ev.evaluate_set(lambda: robot(args.hidden_seed, 0.0), val, keep_logs=0,
+                               corrector_factory=lambda: policy_lib.ReferenceCorrector(params, sac_cfg, cfgs["mdp"]))[0]
+        check = {"n": args.validation_n, "hidden_seed": args.hidden_seed, "payload_kg": 0.0,
+                 "baseline": base, "student_mode": stud}
+        print(f"validation ({args.validation_n} trajectories, 0 kg): baseline Σ {base['sum_error_1e-2rad']:.2f}, "
+              f"student Σ {stud['sum_error_1e-2rad']:.2f} ({base['sum_error_1e-2rad'] / stud['sum_error_1e-2rad']:.2f}x), "
+              f"aborts {stud.get('aborts', 0)}", flush=True)
+    teach = np.array([[e["baseline_sum_error"], e["ilc_sum_error"]] for e in ep])
+    config = {"argv": sys.argv[1:] if argv is None else list(argv), "sac": sac_cfg.to_dict(),
+              "mdp": cfgs["mdp"].to_dict(), "bc": bc_cfg.to_dict(), "ilc": cfgs["ilc"].to_dict(),
+              "overrides": {k: v for k, v in applied.items()}, "train_n": args.train_n, "holdout": args.holdout,
+              "hidden_seed": args.hidden_seed, "payloads": list(args.payload)}
+    out = {"method": "policy distilled from ILC (teacher on training trajectories)", "checkpoint": str(ckpt),
+           "teacher": {"episodes": len(ep), "baseline_sum_mean": float(teach[:, 0].mean()),
+                       "ilc_sum_mean": float(teach[:, 1].mean()),
+                       "ilc_aborts": int(sum(e["ilc_aborted"] for e in ep))},
+           "bc": report, "validation": check, "wall_s": time.time() - t_start,
+           **provenance.provenance(config, [bc_cfg.seed])}
+    provenance.write_json(os.path.join(args.out, "distill.json"), out)
+    print(f"wrote {ckpt} and {os.path.join(args.out, 'distill.json')}")
+
+
+if __name__ == "__main__":
+    main()

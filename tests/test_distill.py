@@ -1,0 +1,119 @@
+"""Distillation of ILC into a policy (srcp_jax.distill): ILC in the policy's action space on a fake
+robot whose error is computed by hand, the tape's states, behaviour cloning of a known target, and
+the CLI's refusals."""
+
+from __future__ import annotations
+
+import os
+import runpy
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srcp_jax import baxter_facts as bf
+from srcp_jax import distill
+from srcp_jax import ilc
+from srcp_jax import mdp
+from srcp_jax.agents import sac
+from srcp_jax.real_robot import Reading
+
+Q0 = bf.NEUTRAL_Q.copy()
+SAG = 0.01  # rad, below every joint's a_max,q (0.0356 rad)
+
+
+class SagRobot:
+    """The reading after a command is the commanded point plus a constant SAG on every joint."""
+
+    def reset(self, q0):
+        return Reading(np.asarray(q0, float).copy(), np.zeros(7))
+
+    def step(self, q_f, qd_f):
+        return Reading(np.asarray(q_f, float) + SAG, np.zeros(7))
+
+
+MDP = mdp.MDPConfig(correct_velocity=False, use_filter=False)
+
+
+def test_tape_of_half_sends_the_reference_and_records_one_state_per_step():
+    T = 6
+    q, qd = np.tile(Q0, (T, 1)), np.zeros((T, 7))
+    tape = distill.TapeCorrector(MDP, np.full((T - 1, 7), 0.5))
+    from srcp_jax import evaluation as ev
+
+    log = ev.run_reference(SagRobot(), q, qd, tape)
+    np.testing.assert_allclose(log.q_cmd, q, atol=1e-6)  # u = 0.5 is zero correction
+    np.testing.assert_allclose(log.q_obs[1:] - q[1:], SAG, atol=1e-6)
+    assert len(tape.obs) == T - 1 and tape.obs[0].shape == (112,)
+
+
+def test_ilc_tape_halves_a_constant_sag_each_iteration():
+    # no filter, lead 0, L = 0.5: e_k(t) = -SAG * 0.5^k on every joint and point, so the Σ error of
+    # execution k is 7 * SAG * 0.5^k = 0.07, 0.035, 0.0175, 0.00875 rad.
+    T = 8
+    q, qd = np.tile(Q0, (T, 1)), np.zeros((T, 7))
+    cfg = ilc.ILCConfig(iterations=3, gain_q=0.5, lead=0, q_cutoff_hz=None)
+    u, tape, log, sums = distill.ilc_tape(MDP, SagRobot, q, qd, cfg)
+    np.testing.assert_allclose(sums, [0.07, 0.035, 0.0175, 0.00875], rtol=1e-4)
+    # the tape of the scored execution: d = -SAG (1 - 0.5^3) = -0.00875 rad, u = (d / a_max + 1) / 2
+    am = np.asarray(mdp.a_max(MDP))[:7]
+    np.testing.assert_allclose(u, np.broadcast_to((-0.00875 / am + 1) / 2, u.shape), rtol=1e-4)
+    assert len(tape.obs) == T - 1
+
+
+def test_tape_from_correction_maps_the_bound_to_the_ends():
+    b = distill.policy_bound(MDP)
+    u = distill.tape_from_correction(MDP, np.stack([b, -b, 0 * b, 2 * b]))
+    np.testing.assert_allclose(u, [[1.0] * 7, [0.0] * 7, [0.5] * 7, [1.0] * 7])
+    half = mdp.MDPConfig(correct_velocity=False, base_kp=0.4, base_ki=0.3, residual_scale=0.5)
+    np.testing.assert_allclose(distill.policy_bound(half), 0.5 * np.asarray(mdp.a_max(half))[:7], rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_bc_learns_a_constant_action():
+    cfg = sac.SACConfig(action_size=7, beta_param_scale=300.0)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (512, 112))
+    target = jnp.array([0.3, 0.7, 0.5, 0.5, 0.2, 0.8, 0.6])
+    u = jnp.broadcast_to(target, (512, 7))
+    agent = sac.create_agent(jax.random.PRNGKey(1), cfg)
+    params, losses = distill.bc_train(agent.actor_params, obs, u, sac_cfg=cfg,
+                                      bc_cfg=distill.BCConfig(steps=1500, batch_size=128, lr=1e-3))
+    assert float(losses[-50:].mean()) < float(losses[:50].mean())
+    err = distill.mode_error(params, cfg, obs, u)
+    assert float(jnp.max(err)) < 0.02
+
+
+def test_bc_config_and_mdp_are_checked():
+    with pytest.raises(ValueError, match="steps"):
+        distill.BCConfig(steps=0)
+    with pytest.raises(ValueError, match="correct_velocity"):
+        distill.TapeCorrector(mdp.MDPConfig(), np.full((3, 7), 0.5))
+
+
+def _cli(args):
+    return runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))["main"](args)
+
+
+def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        _cli(["--train-n", "3", "--holdout", "3", "--out", str(tmp_path)])
+    assert "--holdout 3 must be below --train-n 3" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _cli(["--override", "mdp.correct_velocity=true", "--out", str(tmp_path)])
+    assert "correct_velocity=false" in capsys.readouterr().err
+    assert not os.listdir(tmp_path)
+
+
+def test_teacher_data_of_other_settings_are_refused_not_overwritten(tmp_path):
+    mod = runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))
+    path = str(tmp_path / "teacher.npz")
+    data = {"episodes": [{"traj": 0, "payload_kg": 0.0, "n_steps": 2}], "obs": [np.zeros((2, 112))],
+            "u": [np.full((2, 7), 0.5)]}
+    mod["save_teacher"](path, data, {"hidden_seed": 0})
+    again = mod["load_teacher"](path, {"hidden_seed": 0})
+    assert again["episodes"] == data["episodes"] and again["obs"][0].shape == (2, 112)
+    before = open(path, "rb").read()
+    with pytest.raises(SystemExit, match="other settings"):
+        mod["load_teacher"](path, {"hidden_seed": 1})
+    assert open(path, "rb").read() == before
