@@ -7,11 +7,15 @@ experiments/evaluate.py --policy and experiments/online.py --init-checkpoint.
 
 Per training trajectory and --payload: ILC (10 iterations) in the policy's raw-action space on the
 CPU real robot at --hidden-seed (`distill.ilc_tape`: every execution goes through the policy's
-own action path); the scored execution's states and actions are the teacher's data. The teacher data
+own action path); the scored execution's states and actions are the teacher's data.
+--dagger-rounds rounds then each fit the clone on everything so far, run its mode on --dagger-n
+of the fitted teacher episodes and label the visited states with that episode's tape at the same
+step (`distill.student_states`); the rounds' data go to <out>/dagger.npz after each round (a
+rerun with the same settings continues from it). The teacher data
 go to <out>/teacher.npz after every --save-every trajectories (a rerun with the same settings
 continues from it; other settings are refused, nothing is overwritten). Then Adam on the Beta
-log-likelihood of the tape (the last --holdout trajectories held out, their loss and mode error
-reported), the actor saved as an online checkpoint <out>/ckpt (episode 0, a fresh critic), and
+log-likelihood of the tape on the teacher's and the rounds' states (the last --holdout
+trajectories held out, their loss and mode error reported), the actor saved as an online checkpoint <out>/ckpt (episode 0, a fresh critic), and
 the student's mode checked on --validation-n validation trajectories against the vendor baseline.
 <out>/distill.json: the teacher's Σ errors (execution 0 and the scored one), the BC losses, the validation check,
 provenance.
@@ -57,7 +61,12 @@ def build_parser():
                     help="payloads (kg) the teacher runs at (each training trajectory at each)")
     ap.add_argument("--hidden-seed", type=int, default=0, help="the robot the teacher practises on")
     ap.add_argument("--holdout", type=non_negative_int, default=10, help="trajectories held out of BC")
-    ap.add_argument("--validation-n", type=non_negative_int, default=20, help="validation check (0: skip)")
+    ap.add_argument("--dagger-rounds", type=non_negative_int, default=6,
+                    help="DAgger rounds (0: clone the teacher's states only)")
+    ap.add_argument("--dagger-n", type=positive_int, default=50, help="teacher episodes the clone runs per round")
+    ap.add_argument("--round-validation-n", type=non_negative_int, default=10,
+                    help="validation trajectories scored after each round's fit (0: skip)")
+    ap.add_argument("--validation-n", type=non_negative_int, default=20, help="final validation check (0: skip)")
     ap.add_argument("--save-every", type=positive_int, default=5, help="teacher data written every N trajectories")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="sac.*, mdp.*, bc.* (BCConfig), ilc.* (ILCConfig) fields")
@@ -79,9 +88,9 @@ def configs(ap, overrides):
 
 
 def _settings(args, cfgs) -> dict:
-    """What the teacher data depend on (a rerun must match to continue from teacher.npz)."""
-    return {"hidden_seed": args.hidden_seed, "payloads": [float(p) for p in args.payload],
-            "ilc": cfgs["ilc"].to_dict(), "mdp_config_hash": cfgs["mdp"].config_hash()}
+    """What the teacher data depend on (a rerun must match to continue from teacher.npz; more
+    trajectories or payloads add episodes to it)."""
+    return {"hidden_seed": args.hidden_seed, "ilc": cfgs["ilc"].to_dict(), "mdp_config_hash": cfgs["mdp"].config_hash()}
 
 
 def load_teacher(path, settings):
@@ -136,6 +145,38 @@ def collect(args, cfgs, trajs, path, settings):
     return data
 
 
+def val_sum(args, params, sac_cfg, mdp_cfg, n):
+    """Σ (1e-2 rad) and aborts of the student's mode on the first n validation trajectories, 0 kg."""
+    val = tr.standard_set("validation", n=n, cache_dir=args.cache_dir)
+    s = ev.evaluate_set(lambda: robot(args.hidden_seed, 0.0), val, keep_logs=0,
+                        corrector_factory=lambda: policy_lib.ReferenceCorrector(params, sac_cfg, mdp_cfg))[0]
+    return s
+
+
+def load_rounds(path, settings):
+    """DAgger data of earlier rounds: list of (obs, u) per round, refused if made with other settings."""
+    import json
+
+    if not os.path.exists(path):
+        return []
+    z = np.load(path, allow_pickle=False)
+    meta = json.loads(str(z["meta"]))
+    if meta["settings"] != settings:
+        raise SystemExit(f"error: {path} holds DAgger rounds of other settings; use another --out")
+    cut = np.cumsum([0] + meta["round_sizes"])
+    return [(z["obs"][a:b], z["u"][a:b]) for a, b in zip(cut[:-1], cut[1:])]
+
+
+def save_rounds(path, rounds, settings):
+    import json
+
+    tmp = provenance.temp_path(path)
+    np.savez(tmp, obs=np.concatenate([o for o, _ in rounds]).astype(np.float32),
+             u=np.concatenate([u for _, u in rounds]).astype(np.float32),
+             meta=json.dumps({"settings": settings, "round_sizes": [len(o) for o, _ in rounds]}))
+    os.replace(tmp, path)
+
+
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -147,55 +188,95 @@ def main(argv=None):
     settings = _settings(args, cfgs)
     trajs = tr.standard_set("train", n=max(args.train_n, 1000), cache_dir=args.cache_dir)
     data = collect(args, cfgs, trajs, os.path.join(args.out, "teacher.npz"), settings)
+    sac_cfg, bc_cfg, mdp_cfg = cfgs["sac"], cfgs["bc"], cfgs["mdp"]
 
-    ep = [e for e in data["episodes"] if e["traj"] < args.train_n]
-    fit_idx = [k for k, e in enumerate(ep) if e["traj"] < args.train_n - args.holdout]
-    hold_idx = [k for k, e in enumerate(ep) if e["traj"] >= args.train_n - args.holdout]
-    cat = lambda key, idx: jnp.asarray(np.concatenate([data[key][k] for k in idx]))  # noqa: E731
+    sel = [k for k, e in enumerate(data["episodes"]) if e["traj"] < args.train_n and e["payload_kg"] in args.payload]
+    ep = [data["episodes"][k] for k in sel]
+    fit_idx = [k for k in sel if data["episodes"][k]["traj"] < args.train_n - args.holdout]
+    hold_idx = [k for k in sel if data["episodes"][k]["traj"] >= args.train_n - args.holdout]
+    cat = lambda key, idx: np.concatenate([data[key][k] for k in idx])  # noqa: E731
     obs_fit, u_fit = cat("obs", fit_idx), cat("u", fit_idx)
-    sac_cfg, bc_cfg = cfgs["sac"], cfgs["bc"]
-    agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
-    t0 = time.time()
-    params, losses = distill.bc_train(agent.actor_params, obs_fit, u_fit, sac_cfg=sac_cfg, bc_cfg=bc_cfg)
-    losses = np.asarray(losses)
-    bc_s = time.time() - t0
-    report = {"fit_transitions": int(obs_fit.shape[0]), "loss_first_100": float(losses[:100].mean()),
-              "loss_last_100": float(losses[-100:].mean()), "wall_s": bc_s,
-              "fit_mode_error_u": np.asarray(distill.mode_error(params, sac_cfg, obs_fit, u_fit)).tolist()}
+
+    def fit(rounds):
+        o = jnp.asarray(np.concatenate([obs_fit, *[r[0] for r in rounds]]))
+        u = jnp.asarray(np.concatenate([u_fit, *[r[1] for r in rounds]]))
+        agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
+        t0 = time.time()
+        params, losses = distill.bc_train(agent.actor_params, o, u, sac_cfg=sac_cfg, bc_cfg=bc_cfg)
+        return agent, params, np.asarray(losses), int(o.shape[0]), time.time() - t0
+
+    # DAgger: every round fits the clone on all data so far, runs it on --dagger-n of the fitted
+    # teacher episodes and labels the states it visits with that episode's tape.
+    dsettings = {**settings, "bc": bc_cfg.to_dict(), "sac": sac_cfg.to_dict(), "dagger_n": args.dagger_n,
+                 "episodes": [[data["episodes"][k]["traj"], data["episodes"][k]["payload_kg"]] for k in fit_idx]}
+    dpath = os.path.join(args.out, "dagger.npz")
+    rounds = load_rounds(dpath, dsettings)
+    curve = []
+    for r in range(len(rounds), args.dagger_rounds):
+        agent, params, _, n_fit, bc_s = fit(rounds)
+        row = {"round": r, "fit_transitions": n_fit, "bc_wall_s": bc_s}
+        if args.round_validation_n:
+            s = val_sum(args, params, sac_cfg, mdp_cfg, args.round_validation_n)
+            row.update(validation_sum_error=s["sum_error_1e-2rad"], validation_aborts=s["aborts"])
+        picks = np.random.default_rng([bc_cfg.seed, r]).choice(len(fit_idx), min(args.dagger_n, len(fit_idx)),
+                                                               replace=False)
+        o_r, u_r = [], []
+        for j in picks:
+            e = data["episodes"][fit_idx[j]]
+            L = int(trajs.lengths[e["traj"]])
+            states, _ = distill.student_states(params, sac_cfg, mdp_cfg, lambda: robot(args.hidden_seed, e["payload_kg"]),
+                                               trajs.q[e["traj"], :L], trajs.qd[e["traj"], :L])
+            o_r.append(states)
+            u_r.append(data["u"][fit_idx[j]][: len(states)])
+        rounds.append((np.concatenate(o_r), np.concatenate(u_r)))
+        save_rounds(dpath, rounds, dsettings)
+        curve.append(row)
+        print(f"DAgger round {r}: clone of {n_fit} transitions" + (
+            f", validation Σ {row['validation_sum_error']:.2f} ({row['validation_aborts']} aborts)"
+            if args.round_validation_n else "") + f"; +{len(rounds[-1][0])} states", flush=True)
+
+    agent, params, losses, n_fit, bc_s = fit(rounds)
+    report = {"fit_transitions": n_fit, "teacher_transitions": int(obs_fit.shape[0]), "dagger_rounds": len(rounds),
+              "loss_first_100": float(losses[:100].mean()), "loss_last_100": float(losses[-100:].mean()),
+              "wall_s": bc_s, "rounds": curve,
+              "fit_mode_error_u": np.asarray(distill.mode_error(params, sac_cfg, jnp.asarray(obs_fit),
+                                                                jnp.asarray(u_fit))).tolist()}
     if hold_idx:
-        obs_h, u_h = cat("obs", hold_idx), cat("u", hold_idx)
+        obs_h, u_h = jnp.asarray(cat("obs", hold_idx)), jnp.asarray(cat("u", hold_idx))
         report.update(holdout_transitions=int(obs_h.shape[0]),
                       holdout_loss=float(distill.bc_loss(params, sac_cfg, obs_h, u_h, bc_cfg.u_eps)),
                       holdout_mode_error_u=np.asarray(distill.mode_error(params, sac_cfg, obs_h, u_h)).tolist(),
                       holdout_zero_correction_error_u=np.asarray(jnp.mean(jnp.abs(u_h - 0.5), axis=0)).tolist())
-    print(f"BC: {bc_cfg.steps} steps in {bc_s:.0f} s, loss {report['loss_first_100']:.2f} -> {report['loss_last_100']:.2f}; "
-          f"held-out mode error {np.mean(report.get('holdout_mode_error_u', [np.nan])):.4f} (zero correction "
+    print(f"BC: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s, loss {report['loss_first_100']:.2f} -> "
+          f"{report['loss_last_100']:.2f}; held-out teacher states: mode error "
+          f"{np.mean(report.get('holdout_mode_error_u', [np.nan])):.4f} (zero correction "
           f"{np.mean(report.get('holdout_zero_correction_error_u', [np.nan])):.4f})", flush=True)
 
     agent = agent.replace(actor_params=params)
     st = ost.OnlineState(agent=agent, acting_params=params, episode=0, transitions=0, updates=0, robot_time_s=0.0,
-                         eval_robot_time_s=0.0, wall_s=time.time() - t_start, sac_cfg=sac_cfg, mdp_cfg=cfgs["mdp"],
+                         eval_robot_time_s=0.0, wall_s=time.time() - t_start, sac_cfg=sac_cfg, mdp_cfg=mdp_cfg,
                          ocfg=ost.OnlineConfig(), info={"init": "distilled from ILC", "distill": settings,
-                                                        "train_n": args.train_n})
+                                                        "train_n": args.train_n, "payloads": list(args.payload),
+                                                        "dagger_rounds": len(rounds)})
     ckpt = ost.save_checkpoint(args.out, st, keep=1)
 
     check = None
     if args.validation_n:
         val = tr.standard_set("validation", n=args.validation_n, cache_dir=args.cache_dir)
         base = ev.evaluate_set(lambda: robot(args.hidden_seed, 0.0), val, keep_logs=0)[0]
-        stud = ev.evaluate_set(lambda: robot(args.hidden_seed, 0.0), val, keep_logs=0,
-                               corrector_factory=lambda: policy_lib.ReferenceCorrector(params, sac_cfg, cfgs["mdp"]))[0]
+        stud = val_sum(args, params, sac_cfg, mdp_cfg, args.validation_n)
         check = {"n": args.validation_n, "hidden_seed": args.hidden_seed, "payload_kg": 0.0,
                  "baseline": base, "student_mode": stud}
         print(f"validation ({args.validation_n} trajectories, 0 kg): baseline Σ {base['sum_error_1e-2rad']:.2f}, "
               f"student Σ {stud['sum_error_1e-2rad']:.2f} ({base['sum_error_1e-2rad'] / stud['sum_error_1e-2rad']:.2f}x), "
-              f"aborts {stud.get('aborts', 0)}", flush=True)
+              f"aborts {stud['aborts']}", flush=True)
     teach = np.array([[e["baseline_sum_error"], e["ilc_sum_error"]] for e in ep])
     config = {"argv": sys.argv[1:] if argv is None else list(argv), "sac": sac_cfg.to_dict(),
-              "mdp": cfgs["mdp"].to_dict(), "bc": bc_cfg.to_dict(), "ilc": cfgs["ilc"].to_dict(),
+              "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": cfgs["ilc"].to_dict(),
               "overrides": {k: v for k, v in applied.items()}, "train_n": args.train_n, "holdout": args.holdout,
-              "hidden_seed": args.hidden_seed, "payloads": list(args.payload)}
-    out = {"method": "policy distilled from ILC (teacher on training trajectories)", "checkpoint": str(ckpt),
+              "hidden_seed": args.hidden_seed, "payloads": list(args.payload), "dagger_rounds": args.dagger_rounds,
+              "dagger_n": args.dagger_n}
+    out = {"method": "policy distilled from ILC (teacher on training trajectories, DAgger)", "checkpoint": str(ckpt),
            "teacher": {"episodes": len(ep), "baseline_sum_mean": float(teach[:, 0].mean()),
                        "ilc_sum_mean": float(teach[:, 1].mean()),
                        "ilc_aborts": int(sum(e["ilc_aborted"] for e in ep))},

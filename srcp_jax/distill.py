@@ -13,10 +13,15 @@ trajectory; it cannot be used on an unseen one. Here it is a teacher only:
 3. `bc_train`: maximises the Beta log-likelihood of u given s (one `lax.scan` of minibatch
    Adam steps); the result is an actor for `sac.SACAgent`, used by its mode like any policy,
    and a starting point for online SAC fine-tuning.
+4. DAgger rounds (`student_states`): the student's mode runs the teacher's trajectories, and the
+   states it visits are labelled with the teacher's tape at the same time step. Cloning the
+   teacher's states alone is not enough: the action history in s(t) predicts the tape almost
+   exactly, so the clone copies its own past actions and drifts once it leaves the teacher's
+   states; the rounds teach it what to do there.
 
-The teacher labels states by time, not by state: the student learns the feed-forward part of
-the correction; what it does off the teacher's states (a payload it never saw, another robot)
-is whatever the network generalises to, and the tests of it are the evaluations.
+The teacher labels states by time, not by state: the student learns the teacher's correction
+along each trajectory; what it does off it (a payload it never saw, another robot) is whatever
+the network generalises to, and the tests of it are the evaluations.
 """
 
 from __future__ import annotations
@@ -128,6 +133,14 @@ class TapeCorrector:
             self._hist, self._carry, self._a, p_o, np.bool_(t == 0), *self._ref, np.int32(t), self.u[t])
         self.obs.append(np.asarray(obs))
         return np.asarray(q_f, np.float64), np.asarray(qd_f, np.float64)
+
+
+def student_states(actor_params, sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig, make_robot, q_ref, qd_ref):
+    """Run the policy's mode on one trajectory: (the states it saw (n, 112), the log); n is the
+    number of steps whose action was sent (fewer than T-1 after an abort)."""
+    corr = policy_lib.ReferenceCorrector(actor_params, sac_cfg, mdp_cfg, record_states=True)
+    log = ev.run_reference(make_robot(), q_ref, qd_ref, corr)
+    return np.stack(corr.states)[: log.n_reached - 1], log
 
 
 @dataclasses.dataclass(frozen=True)

@@ -103,10 +103,11 @@ class ReferenceCorrector:
     `begin(q_ref, qd_ref)` starts a trajectory; `act(q, qd)` takes the encoder reading of the
     current point and returns the corrected point to command next. A missing (non-finite) reading
     holds the last observation, so the state stays finite. `latencies_s` records each call.
-    `__call__(t, reading, q_ref, qd_ref)` is the `evaluation.run_reference` interface."""
+    `__call__(t, reading, q_ref, qd_ref)` is the `evaluation.run_reference` interface.
+    record_states=True keeps each step's state s(t) of the current trajectory in `states`."""
 
     def __init__(self, actor_params, sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig,
-                 deterministic: bool = True, seed: int = 0):
+                 deterministic: bool = True, seed: int = 0, record_states: bool = False):
         self.actor_params = actor_params
         self.sac_cfg, self.mdp_cfg = sac_cfg, mdp_cfg
         self.deterministic = deterministic
@@ -118,6 +119,7 @@ class ReferenceCorrector:
         self._a = jnp.zeros(14, jnp.float32)
         self._ref = None
         self._t = 0
+        self.states: Optional[list[np.ndarray]] = [] if record_states else None
 
     @classmethod
     def load(cls, path, seed_index: int = 0, deterministic: bool = True, seed: int = 0) -> "ReferenceCorrector":
@@ -134,6 +136,8 @@ class ReferenceCorrector:
         self._carry = mdp.carry_init(self.mdp_cfg, self._ref[0][0], self._ref[1][0])
         self._a = jnp.zeros(14, jnp.float32)
         self._t = 0
+        if self.states is not None:
+            self.states = []
 
     def act(self, q, qd):
         """Corrected reference point (q_f, q̇_f) for the next 20 Hz point, from the current reading."""
@@ -155,6 +159,8 @@ class ReferenceCorrector:
             np.int32(self._t), self._key)
         self._t += 1
         out = unpack(np.asarray(packed))
+        if self.states is not None:
+            self.states.append(out["obs"])
         q_f, qd_f = out["q_f"].astype(np.float64), out["qd_f"].astype(np.float64)
         self.latencies_s.append(time.perf_counter() - t0)
         return q_f, qd_f

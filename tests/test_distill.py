@@ -117,3 +117,17 @@ def test_teacher_data_of_other_settings_are_refused_not_overwritten(tmp_path):
     with pytest.raises(SystemExit, match="other settings"):
         mod["load_teacher"](path, {"hidden_seed": 1})
     assert open(path, "rb").read() == before
+
+
+def test_student_states_records_one_state_per_sent_step():
+    T = 6
+    q, qd = np.tile(Q0, (T, 1)), np.zeros((T, 7))
+    cfg = sac.SACConfig(action_size=7, beta_param_scale=300.0, actor_head_init="zeros")
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg)
+    states, log = distill.student_states(agent.actor_params, cfg, MDP, SagRobot, q, qd)
+    assert states.shape == (T - 1, 112)
+    np.testing.assert_allclose(log.q_cmd, q, atol=1e-6)  # a zero head's mode is u = 0.5: no correction
+    # the state's Δq block (scaled) holds the sag from the first reading on
+    dq = states[:, mdp.OBS_SLICES["dp_o_t"]][:, :7]
+    np.testing.assert_allclose(dq[1:], np.broadcast_to(SAG / (MDP.err_scale_mult * np.asarray(MDP.err_q_scale)), (T - 2, 7)).clip(-1, 1),
+                               rtol=1e-4)
