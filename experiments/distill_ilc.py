@@ -1,24 +1,28 @@
-"""Distil ILC (the privileged teacher) into a reference-correction policy by behaviour cloning
-(srcp_jax/distill.py), on TRAINING trajectories only; the result is a policy checkpoint for
-experiments/evaluate.py --policy and experiments/online.py --init-checkpoint.
+"""Distil ILC (the privileged teacher) into a reference-correction policy: behaviour cloning with
+DAgger rounds (srcp_jax/distill.py), on TRAINING trajectories only. The result is a policy
+checkpoint for experiments/evaluate.py --policy and experiments/online.py --init-checkpoint.
 
-    python experiments/distill_ilc.py --train-n 100 --out runs/distill_ilc
+    python experiments/distill_ilc.py --train-n 160 --out runs/distill_ilc
     python experiments/evaluate.py --policy runs/distill_ilc/ckpt --trajectories test --payload 0 0.9
 
-Per training trajectory and --payload: ILC (10 iterations) in the policy's raw-action space on the
-CPU real robot at --hidden-seed (`distill.ilc_tape`: every execution goes through the policy's
-own action path); the scored execution's states and actions are the teacher's data.
---dagger-rounds rounds then each fit the clone on everything so far, run its mode on --dagger-n
-of the fitted teacher episodes and label the visited states with that episode's tape at the same
-step (`distill.student_states`); the rounds' data go to <out>/dagger.npz after each round (a
-rerun with the same settings continues from it). The teacher data
-go to <out>/teacher.npz after every --save-every trajectories (a rerun with the same settings
-continues from it; other settings are refused, nothing is overwritten). Then Adam on the Beta
-log-likelihood of the tape on the teacher's and the rounds' states (the last --holdout
-trajectories held out, their loss and mode error reported), the actor saved as an online checkpoint <out>/ckpt (episode 0, a fresh critic), and
-the student's mode checked on --validation-n validation trajectories against the vendor baseline.
-<out>/distill.json: the teacher's Σ errors (execution 0 and the scored one), the BC losses, the validation check,
-provenance.
+1. Teacher: per training trajectory and --payload, ILC (10 iterations) in the policy's raw-action
+   space on the CPU real robot at --hidden-seed (`distill.ilc_tape`: every execution goes through
+   the policy's own action path); the scored execution's states and actions are the teacher's
+   data, written to <out>/teacher.npz every --save-every episodes. A rerun with the same settings
+   continues from it, and more trajectories or payloads add episodes; other settings are refused
+   and nothing is overwritten.
+2. DAgger: each of --dagger-rounds rounds fits the clone (Adam on the Beta log-likelihood) on
+   everything so far, optionally scores it on --round-validation-n validation trajectories, runs
+   its mode on --dagger-n of the fitted teacher episodes and labels the visited states with that
+   episode's tape at the same step (`distill.student_states`). The rounds' data go to
+   <out>/dagger.npz after each round; a rerun with the same settings continues from it.
+3. The final clone is fitted on all data (the last --holdout trajectories held out of every fit;
+   its loss and mode error on their teacher states are reported), saved as an online checkpoint
+   <out>/ckpt (episode 0, a fresh critic), and its mode is checked on --validation-n validation
+   trajectories at 0 kg against the vendor baseline.
+
+<out>/distill.json: the teacher's Σ errors (its execution 0 and the scored one), the per-round
+curve, the BC losses, the validation check, provenance.
 
 Configs: the SRCP+ options are the defaults here (mdp.correct_velocity=false,
 sac.beta_param_scale=300, mdp.err_scale_mult=2); --override sac.* / mdp.* / bc.* / ilc.* change
