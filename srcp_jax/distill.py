@@ -147,7 +147,7 @@ def student_states(actor_params, sac_cfg: sac.SACConfig, mdp_cfg: mdp.MDPConfig,
 class BCConfig(Config):
     """Behaviour cloning of the tape (Adam on the mean negative Beta log-likelihood)."""
 
-    steps: int = 20_000
+    steps: int = 60_000
     batch_size: int = 256
     lr: float = 3e-4
     u_eps: float = 1e-3  # targets are clipped to [u_eps, 1 - u_eps] (a bound itself has no density)
