@@ -2,7 +2,7 @@
 DAgger rounds (srcp_jax/distill.py), on TRAINING trajectories only. The result is a policy
 checkpoint for experiments/evaluate.py --policy and experiments/online.py --init-checkpoint.
 
-    python experiments/distill_ilc.py --train-n 160 --out runs/distill_ilc
+    python experiments/distill_ilc.py --train-n 320 --out runs/distill_ilc
     python experiments/evaluate.py --policy runs/distill_ilc/ckpt --trajectories test --payload 0 0.9
 
 1. Teacher: per training trajectory and --payload, ILC (10 iterations) in the policy's raw-action
@@ -65,9 +65,9 @@ def build_parser():
                     help="payloads (kg) the teacher runs at (each training trajectory at each)")
     ap.add_argument("--hidden-seed", type=int, default=0, help="the robot the teacher practises on")
     ap.add_argument("--holdout", type=non_negative_int, default=10, help="trajectories held out of BC")
-    ap.add_argument("--dagger-rounds", type=non_negative_int, default=6,
+    ap.add_argument("--dagger-rounds", type=non_negative_int, default=8,
                     help="DAgger rounds (0: clone the teacher's states only)")
-    ap.add_argument("--dagger-n", type=positive_int, default=50, help="teacher episodes the clone runs per round")
+    ap.add_argument("--dagger-n", type=positive_int, default=60, help="teacher episodes the clone runs per round")
     ap.add_argument("--round-validation-n", type=non_negative_int, default=10,
                     help="validation trajectories scored after each round's fit (0: skip)")
     ap.add_argument("--validation-n", type=non_negative_int, default=20, help="final validation check (0: skip)")
