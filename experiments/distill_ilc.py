@@ -33,6 +33,7 @@ iterations and abort_gain_factor apply, its velocity settings do not).
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -97,29 +98,44 @@ def _settings(args, cfgs) -> dict:
     return {"hidden_seed": args.hidden_seed, "ilc": cfgs["ilc"].to_dict(), "mdp_config_hash": cfgs["mdp"].config_hash()}
 
 
-def load_teacher(path, settings):
+def _read(path, settings, what):
+    """(meta, npz) of a data file written by `_write`, or None if there is none; SystemExit if its
+    settings differ (the file is left as it is)."""
     if not os.path.exists(path):
-        return {"episodes": [], "obs": [], "u": []}
+        return None
     z = np.load(path, allow_pickle=False)
-    import json
-
     meta = json.loads(str(z["meta"]))
     if meta["settings"] != settings:
-        raise SystemExit(f"error: {path} holds teacher data of other settings ({meta['settings']}); "
-                         "use another --out")
-    ep = meta["episodes"]
-    cut = np.cumsum([0] + [e["n_steps"] for e in ep])
-    return {"episodes": ep, "obs": [z["obs"][a:b] for a, b in zip(cut[:-1], cut[1:])],
-            "u": [z["u"][a:b] for a, b in zip(cut[:-1], cut[1:])]}
+        keys = sorted(k for k in set(meta["settings"]) | set(settings) if meta["settings"].get(k) != settings.get(k))
+        raise SystemExit(f"error: {path} holds {what} of other settings (differing: {', '.join(keys)}); use another --out")
+    return meta, z
+
+
+def _segments(z, sizes):
+    """The (obs, u) arrays of `_write`'s file cut back into consecutive segments of `sizes` rows."""
+    cut = np.cumsum([0] + list(sizes))
+    return ([z["obs"][a:b] for a, b in zip(cut[:-1], cut[1:])], [z["u"][a:b] for a, b in zip(cut[:-1], cut[1:])])
+
+
+def _write(path, obs, u, meta):
+    """obs and u segments concatenated, with `meta` as JSON, written atomically to `path`."""
+    tmp = provenance.temp_path(path)
+    np.savez(tmp, obs=np.concatenate(obs).astype(np.float32), u=np.concatenate(u).astype(np.float32),
+             meta=json.dumps(meta))
+    os.replace(tmp, path)
+
+
+def load_teacher(path, settings):
+    got = _read(path, settings, "teacher data")
+    if got is None:
+        return {"episodes": [], "obs": [], "u": []}
+    meta, z = got
+    obs, u = _segments(z, [e["n_steps"] for e in meta["episodes"]])
+    return {"episodes": meta["episodes"], "obs": obs, "u": u}
 
 
 def save_teacher(path, data, settings):
-    import json
-
-    tmp = provenance.temp_path(path)
-    np.savez(tmp, obs=np.concatenate(data["obs"]).astype(np.float32), u=np.concatenate(data["u"]).astype(np.float32),
-             meta=json.dumps({"settings": settings, "episodes": data["episodes"]}))
-    os.replace(tmp, path)
+    _write(path, data["obs"], data["u"], {"settings": settings, "episodes": data["episodes"]})
 
 
 def robot(hidden_seed, kg):
@@ -159,26 +175,16 @@ def val_sum(args, params, sac_cfg, mdp_cfg, n):
 
 def load_rounds(path, settings):
     """DAgger data of earlier rounds: list of (obs, u) per round, refused if made with other settings."""
-    import json
-
-    if not os.path.exists(path):
+    got = _read(path, settings, "DAgger rounds")
+    if got is None:
         return []
-    z = np.load(path, allow_pickle=False)
-    meta = json.loads(str(z["meta"]))
-    if meta["settings"] != settings:
-        raise SystemExit(f"error: {path} holds DAgger rounds of other settings; use another --out")
-    cut = np.cumsum([0] + meta["round_sizes"])
-    return [(z["obs"][a:b], z["u"][a:b]) for a, b in zip(cut[:-1], cut[1:])]
+    meta, z = got
+    return list(zip(*_segments(z, meta["round_sizes"])))
 
 
 def save_rounds(path, rounds, settings):
-    import json
-
-    tmp = provenance.temp_path(path)
-    np.savez(tmp, obs=np.concatenate([o for o, _ in rounds]).astype(np.float32),
-             u=np.concatenate([u for _, u in rounds]).astype(np.float32),
-             meta=json.dumps({"settings": settings, "round_sizes": [len(o) for o, _ in rounds]}))
-    os.replace(tmp, path)
+    _write(path, [o for o, _ in rounds], [u for _, u in rounds],
+           {"settings": settings, "round_sizes": [len(o) for o, _ in rounds]})
 
 
 def main(argv=None):
