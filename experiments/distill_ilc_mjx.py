@@ -1,0 +1,221 @@
+"""Distil ILC into a reference-correction policy in the MJX simulator alone (no real data at all):
+ILC practises each training episode in the vectorised env, and the policy is cloned from it with
+DAgger rounds (srcp_jax/distill_env.py). The result is a policy checkpoint for
+experiments/evaluate.py --policy (zero-shot on the real robot) and experiments/online.py --init-checkpoint.
+
+    python experiments/distill_ilc_mjx.py --episodes 256 --out runs/distill_mjx          # CPU
+    python experiments/distill_ilc_mjx.py --episodes 8192 --batch 4096 --out runs/distill_mjx_gpu
+    python experiments/evaluate.py --policy runs/distill_mjx/ckpt --trajectories test --payload 0 0.9
+
+Episodes: episode i follows training trajectory i mod --train-n with the physics drawn by the env's
+randomisation from key (--seed, i); the defaults are the SRCP+ pretraining randomisation (link masses
+x U(0.8, 1.2), payload-sized constant disturbance torques, a hand payload U(0, 1.5) kg; env.* overrides
+change it, `--override env.payload_kg=0,0` never attaches a payload).
+
+1. Teacher: ILC (ilc.* settings, 10 iterations) on every episode in the policy's raw-action space,
+   all episodes of a --batch at once (episodes sorted by length).
+2. DAgger: each of --dagger-rounds rounds fits the clone (--round-bc-steps Adam steps, continuing from
+   the last round's clone) on everything so far, scores its mode on the validation set in MJX (the
+   nominal model, as pretraining does) and runs it on every episode, labelling the states it visits
+   with the episode's tape.
+3. The final clone: bc.steps on all data from a fresh network, scored on the validation set, saved as an
+   online checkpoint <out>/ckpt.
+
+<out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
+wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srcp_jax import cli
+from srcp_jax import distill
+from srcp_jax import distill_env as de
+from srcp_jax import ilc
+from srcp_jax import mdp
+from srcp_jax import provenance
+from srcp_jax.agents import sac
+from srcp_jax.cli import non_negative_int, one_line, positive_float, positive_int
+from srcp_jax.envs import registry
+from srcp_jax.envs.mjx_env import RandomizationConfig
+from srcp_jax.training import online_state as ost
+
+SRCP_PLUS = ("mdp.correct_velocity=false", "sac.beta_param_scale=300", "mdp.err_scale_mult=2")
+# The SRCP+ pretraining randomisation (experiments/gpu_sweep.sh): payload-sized disturbances, a hand payload.
+RANDOMIZATION = ("env.enabled=true", "env.link_mass=0.8,1.2", "env.disturbance_torque=0.5,6,3.5,4,1.3,1.3,0.2",
+                 "env.payload_kg=0,1.5")
+
+
+def build_parser():
+    ap = cli.OneLineErrorParser(description=__doc__, formatter_class=cli.HelpFormatter)
+    ap.add_argument("--env", choices=("mjx", "toy"), default="mjx", help="toy: the CPU test stand-in")
+    ap.add_argument("--train-n", type=positive_int, default=1000, help="training trajectories in the bank")
+    ap.add_argument("--episodes", type=positive_int, default=256, help="teacher episodes (trajectory, physics draw)")
+    ap.add_argument("--batch", type=positive_int, default=128, help="episodes stepped at once")
+    ap.add_argument("--dagger-rounds", type=non_negative_int, default=6, help="DAgger rounds")
+    ap.add_argument("--round-bc-steps", type=positive_int, default=10_000, help="BC steps of each round's fit")
+    ap.add_argument("--validation-n", type=positive_int, default=100, help="MJX validation episodes (nominal model)")
+    ap.add_argument("--seed", type=int, default=0, help="physics draws and encoder noise")
+    ap.add_argument("--time-limit-s", type=positive_float, default=None,
+                    help="no DAgger round starts after this many seconds (the final fit always runs; default: none)")
+    ap.add_argument("--physics-step", default="auto", help="mjx: auto | lean | tree | mjx")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                    help="sac.*, mdp.*, bc.* (BCConfig), ilc.* (ILCConfig), env.* (RandomizationConfig) fields")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--cache-dir", default="data/trajectories", help="trajectory-set cache")
+    return ap
+
+
+def configs(ap, args):
+    base = [*SRCP_PLUS, *(RANDOMIZATION if args.env == "mjx" else ())]
+    try:
+        cfgs, applied = cli.apply_overrides([*base, *args.override],
+                                            {"sac": sac.SACConfig(), "mdp": mdp.MDPConfig(), "bc": distill.BCConfig(),
+                                             "ilc": ilc.ILCConfig(), "env": RandomizationConfig()})
+        distill.check_mdp(cfgs["mdp"])
+        if args.env != "mjx" and any(k.startswith("env.") for k in applied):
+            raise ValueError("env.* overrides (the MJX env's randomisation) apply to --env mjx only")
+        spec = registry.EnvSpec(kind=args.env, train_trajectories=args.train_n, eval_trajectories=args.validation_n,
+                                mdp=cfgs["mdp"], **({"randomization": cfgs["env"], "cache_dir": args.cache_dir,
+                                                     "physics_step": args.physics_step} if args.env == "mjx" else {}))
+    except ValueError as e:
+        ap.error(one_line(e))
+    cfgs["sac"] = dataclasses.replace(cfgs["sac"], action_size=mdp.action_dim(cfgs["mdp"]))
+    return cfgs, applied, spec
+
+
+def episode_keys(seed: int, idx: np.ndarray) -> jnp.ndarray:
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.asarray(idx, jnp.uint32))
+
+
+def validate(eval_env, params, sac_cfg, n, seed):
+    """Mean Σ joint error (1e-2 rad) and abort fraction of the policy's mode (None: u = 0.5, the
+    vendor baseline) on the first n validation trajectories of the eval env."""
+    idx = np.arange(n)
+    keys = episode_keys(seed + 7919, idx)
+    if params is None:
+        res = de.run_episodes(eval_env, keys, keys, idx,
+                              tape=np.full((n, eval_env.bank_q.shape[1] - 1, eval_env.action_size), 0.5, np.float32))
+    else:
+        res = de.run_episodes(eval_env, keys, keys, idx, actor_params=params, sac_cfg=sac_cfg)
+    return float(100 * np.mean(res["sum_err"])), float(np.mean(res["aborted"]))
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    cfgs, applied, spec = configs(ap, args)
+    if args.episodes % args.batch:
+        ap.error(f"--episodes {args.episodes} must be a multiple of --batch {args.batch} (one compiled batch size)")
+    sac_cfg, bc_cfg, mdp_cfg, ilc_cfg = cfgs["sac"], cfgs["bc"], cfgs["mdp"], cfgs["ilc"]
+    t_start = time.time()
+    env, eval_env = registry.make(spec)
+    os.makedirs(args.out, exist_ok=True)
+    ep_idx = np.arange(args.episodes)
+    trajs = ep_idx % env.num_traj
+    keys = episode_keys(args.seed, ep_idx)
+    batches = de.length_batches(np.asarray(env.bank_len)[trajs], args.batch)
+    clock = lambda: time.time() - t_start  # noqa: E731
+
+    # 1. the teacher
+    tapes = np.zeros((args.episodes, env.bank_q.shape[1] - 1, env.action_size), np.float32)
+    obs_t, u_t, sums, aborted = [], [], [], []
+    for b, sel in enumerate(batches):
+        u, res, s = de.ilc_tapes(env, keys[sel], trajs[sel], ilc_cfg, noise_seed=args.seed)
+        tapes[sel] = np.asarray(u)
+        o, uu = de.masked_pairs(res, u)
+        obs_t.append(o)
+        u_t.append(uu)
+        sums.append(s)
+        aborted.append(np.asarray(res["aborted"]))
+        print(f"teacher batch {b + 1}/{len(batches)}: {len(sel)} episodes, Σ {100 * s[0].mean():.2f} -> "
+              f"{100 * s[-1].mean():.2f} ({clock():.0f} s)", flush=True)
+    sums, aborted = np.concatenate(sums, axis=1), np.concatenate(aborted)
+    teacher_s = clock()
+    data_o, data_u = [np.concatenate(obs_t)], [np.concatenate(u_t)]
+    base_val, base_abort = validate(eval_env, None, sac_cfg, args.validation_n, args.seed)
+    print(f"teacher: {args.episodes} episodes, Σ {100 * sums[0].mean():.2f} -> {100 * sums[-1].mean():.2f} "
+          f"(scored executions aborted: {int(aborted.sum())}); {len(data_o[0])} transitions; validation baseline "
+          f"Σ {base_val:.2f} ({clock():.0f} s)", flush=True)
+
+    def fit(params, steps, seed):
+        o, u = jnp.asarray(np.concatenate(data_o)), jnp.asarray(np.concatenate(data_u))
+        t0 = time.time()
+        p, losses = distill.bc_train(params, o, u, sac_cfg=sac_cfg,
+                                     bc_cfg=dataclasses.replace(bc_cfg, steps=steps, seed=seed))
+        return p, np.asarray(losses), int(o.shape[0]), time.time() - t0
+
+    agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
+    params, curve = agent.actor_params, []
+    config = {"argv": sys.argv[1:] if argv is None else list(argv), "env": spec.resolved().to_dict(),
+              "sac": sac_cfg.to_dict(), "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": ilc_cfg.to_dict(),
+              "overrides": dict(applied), "episodes": args.episodes, "batch": args.batch,
+              "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps,
+              "validation_n": args.validation_n, "seed": args.seed}
+
+    def save(params, stage, final=None):
+        """The clone as an online checkpoint and distill.json so far (after every round, so that an
+        interrupted run keeps its latest clone)."""
+        info = {"init": "distilled from ILC in the MJX env (no real data)", "stage": stage,
+                "env": spec.resolved().to_dict(), "episodes": args.episodes, "dagger_rounds": len(curve)}
+        st = ost.OnlineState(agent=agent.replace(actor_params=params), acting_params=params, episode=0,
+                             transitions=0, updates=0, robot_time_s=0.0, eval_robot_time_s=0.0, wall_s=clock(),
+                             sac_cfg=sac_cfg, mdp_cfg=mdp_cfg, ocfg=ost.OnlineConfig(), info=info)
+        ckpt = ost.save_checkpoint(args.out, st, keep=1)
+        out = {"method": "policy distilled from ILC in the MJX env (teacher on training episodes, DAgger; "
+                         "no real data)",
+               "checkpoint": str(ckpt), "stage": stage, "complete": final is not None,
+               "backend": jax.default_backend(),
+               "teacher": {"episodes": args.episodes, "sum_error_per_iteration": (100 * sums.mean(axis=1)).tolist(),
+                           "transitions": int(len(data_o[0])), "aborted": int(aborted.sum()), "wall_s": teacher_s},
+               "validation_baseline": {"sum_error": base_val, "abort_frac": base_abort},
+               "rounds": curve, "dagger_rounds_done": len(curve), "final": final, "wall_s": clock(),
+               **provenance.provenance(config, [args.seed, bc_cfg.seed])}
+        provenance.write_json(os.path.join(args.out, "distill.json"), out)
+        return ckpt
+
+    for r in range(args.dagger_rounds):
+        if args.time_limit_s is not None and clock() > args.time_limit_s:
+            print(f"time limit: {r} of {args.dagger_rounds} DAgger rounds done", flush=True)
+            break
+        params, losses, n_fit, bc_s = fit(params, args.round_bc_steps, bc_cfg.seed + r)
+        v, va = validate(eval_env, params, sac_cfg, args.validation_n, args.seed)
+        t_clone = clock()  # when this round's clone and its validation score exist
+        o_r, u_r = [], []
+        for sel in batches:
+            res = de.run_episodes(env, keys[sel], keys[sel], trajs[sel], actor_params=params, sac_cfg=sac_cfg)
+            o, uu = de.masked_pairs(res, tapes[sel])
+            o_r.append(o)
+            u_r.append(uu)
+        data_o.append(np.concatenate(o_r))
+        data_u.append(np.concatenate(u_r))
+        row = {"round": r, "fit_transitions": n_fit, "bc_wall_s": bc_s, "loss_last_100": float(losses[-100:].mean()),
+               "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v,
+               "wall_s": t_clone}
+        curve.append(row)
+        save(params, f"round {r} clone")
+        print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
+              f"aborts {va:.2f}); +{len(data_o[-1])} states ({clock():.0f} s)", flush=True)
+
+    params, losses, n_fit, bc_s = fit(agent.actor_params, bc_cfg.steps, bc_cfg.seed)
+    v, va = validate(eval_env, params, sac_cfg, args.validation_n, args.seed)
+    final = {"fit_transitions": n_fit, "bc_steps": bc_cfg.steps, "bc_wall_s": bc_s,
+             "loss_first_100": float(losses[:100].mean()), "loss_last_100": float(losses[-100:].mean()),
+             "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v, "wall_s": clock()}
+    print(f"final clone: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "
+          f"({base_val / v:.2f}x, aborts {va:.2f}) ({clock():.0f} s)", flush=True)
+
+    ckpt = save(params, "final clone", final)
+    print(f"wrote {ckpt} and {os.path.join(args.out, 'distill.json')}")
+
+
+if __name__ == "__main__":
+    main()

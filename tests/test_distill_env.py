@@ -1,0 +1,104 @@
+"""ILC distillation in a vectorised env (srcp_jax/distill_env.py) on the toy env, whose error the
+test computes by hand, and its CLI (experiments/distill_ilc_mjx.py) on the toy env."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srcp_jax import distill_env as de
+from srcp_jax import ilc
+from srcp_jax import mdp
+from srcp_jax.agents import sac
+from srcp_jax.envs.toy_env import ToyDynamicsConfig, ToyEnv, toy_bank
+
+MDP = mdp.MDPConfig(correct_velocity=False, use_filter=False)
+# lag 1: the joint reaches the commanded point plus the offset b in one step (no lag, no feed-forward
+# term), so the reading at point t+1 is q_ref(t+1) + d(t) + b exactly.
+EXACT = ToyDynamicsConfig(lag=(1.0,) * 7)
+
+
+def test_masked_q_filter_is_ilc_q_filter_on_the_first_n_rows():
+    x = np.random.default_rng(0).normal(size=(20, 3))
+    a = ilc.q_filter_alpha(4.0)
+    for n in (20, 13, 2):
+        got = np.asarray(de.masked_q_filter(jnp.asarray(x), n, a))[:n]
+        np.testing.assert_allclose(got, ilc.q_filter(x[:n], 4.0), atol=1e-6)
+
+
+def test_ilc_tapes_halve_a_constant_offset_each_iteration():
+    # lead 0, L = 0.5, no filters: e_k(t) = -b 0.5^k at every point, so the Σ error of execution k
+    # is Σ_j |b_j| 0.5^k = 0.081, 0.0405, 0.02025, 0.010125 rad (|b| = 0.012 + 0.018 + ... = 0.081).
+    env = ToyEnv(*toy_bank(3, 0), mdp_cfg=MDP, dynamics=EXACT)
+    cfg = ilc.ILCConfig(iterations=3, gain_q=0.5, lead=0, q_cutoff_hz=None)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    u, res, sums = de.ilc_tapes(env, keys, np.arange(3), cfg)
+    expect = 0.081 * 0.5 ** np.arange(4)
+    np.testing.assert_allclose(sums, np.broadcast_to(expect[:, None], (4, 3)), rtol=1e-4)
+    # the scored tape: d = -b (1 - 0.5^3), u = (d / a_max + 1) / 2, on every step that was sent
+    b = np.asarray(EXACT.steady_offset)
+    am = np.asarray(mdp.a_max(MDP))[:7]
+    alive = np.asarray(res["alive"])
+    assert alive.sum(axis=1).tolist() == (np.asarray(env.bank_len) - 1).tolist()
+    np.testing.assert_allclose(np.asarray(u)[alive], np.broadcast_to((-b * 0.875 / am + 1) / 2, (alive.sum(), 7)),
+                               rtol=1e-4)
+    obs, uu = de.masked_pairs(res, u)
+    assert obs.shape == (alive.sum(), mdp.OBS_SIZE) and uu.shape == (alive.sum(), 7)
+
+
+def test_a_policy_run_replayed_as_a_tape_is_the_same_execution():
+    env = ToyEnv(*toy_bank(4, 0), mdp_cfg=MDP, dynamics=ToyDynamicsConfig(encoder_noise_q=1e-4))
+    cfg = sac.SACConfig(action_size=7, beta_param_scale=300.0)
+    params = sac.create_agent(jax.random.PRNGKey(1), cfg).actor_params
+    keys = jax.random.split(jax.random.PRNGKey(2), 4)
+    a = de.run_episodes(env, keys, keys, np.arange(4), actor_params=params, sac_cfg=cfg)
+    b = de.run_episodes(env, keys, keys, np.arange(4), tape=a["u"])
+    np.testing.assert_allclose(np.asarray(b["sum_err"]), np.asarray(a["sum_err"]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(b["obs"]), np.asarray(a["obs"]), atol=1e-6)
+    with pytest.raises(ValueError, match="exactly one"):
+        de.run_episodes(env, keys, keys, np.arange(4))
+
+
+def test_length_batches_sort_by_length():
+    got = de.length_batches(np.array([5, 3, 9, 3, 7]), 2)
+    assert [g.tolist() for g in got] == [[1, 3], [0, 4], [2]]
+
+
+def _main(argv):
+    from experiments import distill_ilc_mjx
+
+    distill_ilc_mjx.main(argv)
+
+
+@pytest.mark.slow
+def test_cli_on_the_toy_env_writes_a_loadable_policy_that_beats_the_baseline(tmp_path):
+    out = tmp_path / "d"
+    _main(["--env", "toy", "--train-n", "16", "--episodes", "16", "--batch", "8", "--dagger-rounds", "1",
+           "--round-bc-steps", "300", "--validation-n", "8", "--override", "bc.steps=600", "--out", str(out)])
+    rep = json.loads((out / "distill.json").read_text())
+    it = rep["teacher"]["sum_error_per_iteration"]
+    assert it[-1] < 0.2 * it[0]  # ILC removes most of the toy's offset error
+    assert rep["final"]["validation_sum_error"] < rep["validation_baseline"]["sum_error"]
+    from srcp_jax import policy
+
+    corr = policy.ReferenceCorrector.load(str(out / "ckpt"))
+    assert corr.mdp_cfg.correct_velocity is False
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--env", "toy", "--override", "env.payload_kg=0,1"], "apply to --env mjx only"),
+    (["--env", "toy", "--override", "mdp.correct_velocity=true"], "correct_velocity=false"),
+    (["--env", "toy", "--override", "bc.steps=0"], "positive int"),
+])
+def test_cli_refuses_bad_settings_in_one_line_and_writes_nothing(tmp_path, capsys, argv, msg):
+    out = tmp_path / "d"
+    with pytest.raises(SystemExit):
+        _main([*argv, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert msg in err and "\n" not in err
+    assert not os.path.exists(out)
