@@ -18,7 +18,8 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
    the last round's clone) on everything so far, scores its mode on the validation set in MJX (the
    nominal model, as pretraining does) and runs it on every episode, labelling the states it visits
    with the episode's tape.
-3. The final clone: bc.steps on all data from a fresh network, scored on the validation set, saved as an
+3. The final clone: bc.steps on all data, continuing from the last round's clone (--final-init fresh:
+   from a fresh network), scored on the validation set, saved as an
    online checkpoint <out>/ckpt.
 
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
@@ -62,6 +63,8 @@ def build_parser():
     ap.add_argument("--batch", type=positive_int, default=128, help="episodes stepped at once")
     ap.add_argument("--dagger-rounds", type=non_negative_int, default=6, help="DAgger rounds")
     ap.add_argument("--round-bc-steps", type=positive_int, default=10_000, help="BC steps of each round's fit")
+    ap.add_argument("--final-init", choices=("last", "fresh"), default="last",
+                    help="the final fit continues from the last round's clone, or starts from a fresh network")
     ap.add_argument("--validation-n", type=positive_int, default=100, help="MJX validation episodes (nominal model)")
     ap.add_argument("--seed", type=int, default=0, help="physics draws and encoder noise")
     ap.add_argument("--time-limit-s", type=positive_float, default=None,
@@ -158,7 +161,7 @@ def main(argv=None):
     config = {"argv": sys.argv[1:] if argv is None else list(argv), "env": spec.resolved().to_dict(),
               "sac": sac_cfg.to_dict(), "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": ilc_cfg.to_dict(),
               "overrides": dict(applied), "episodes": args.episodes, "batch": args.batch,
-              "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps,
+              "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps, "final_init": args.final_init,
               "validation_n": args.validation_n, "seed": args.seed}
 
     def save(params, stage, final=None):
@@ -205,7 +208,8 @@ def main(argv=None):
         print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
               f"aborts {va:.2f}); +{len(data_o[-1])} states ({clock():.0f} s)", flush=True)
 
-    params, losses, n_fit, bc_s = fit(agent.actor_params, bc_cfg.steps, bc_cfg.seed)
+    params, losses, n_fit, bc_s = fit(agent.actor_params if args.final_init == "fresh" or not curve else params,
+                                      bc_cfg.steps, bc_cfg.seed)
     v, va = validate(eval_env, params, sac_cfg, args.validation_n, args.seed)
     final = {"fit_transitions": n_fit, "bc_steps": bc_cfg.steps, "bc_wall_s": bc_s,
              "loss_first_100": float(losses[:100].mean()), "loss_last_100": float(losses[-100:].mean()),
