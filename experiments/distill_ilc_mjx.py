@@ -143,18 +143,30 @@ def main(argv=None):
               f"{100 * s[-1].mean():.2f} ({clock():.0f} s)", flush=True)
     sums, aborted = np.concatenate(sums, axis=1), np.concatenate(aborted)
     teacher_s = clock()
-    data_o, data_u = [np.concatenate(obs_t)], [np.concatenate(u_t)]
+    teacher_o, teacher_u = np.concatenate(obs_t), np.concatenate(u_t)
     base_val, base_abort = validate(eval_env, None, sac_cfg, args.validation_n, args.seed)
     print(f"teacher: {args.episodes} episodes, Σ {100 * sums[0].mean():.2f} -> {100 * sums[-1].mean():.2f} "
-          f"(scored executions aborted: {int(aborted.sum())}); {len(data_o[0])} transitions; validation baseline "
+          f"(scored executions aborted: {int(aborted.sum())}); {len(teacher_o)} transitions; validation baseline "
           f"Σ {base_val:.2f} ({clock():.0f} s)", flush=True)
 
+    # everything so far, on the device, in buffers whose capacity doubles (BC compiles once per capacity)
+    dev = {"o": jnp.asarray(teacher_o), "u": jnp.asarray(teacher_u), "n": len(teacher_o)}
+
+    def append(o, u):
+        n, cap = dev["n"], dev["o"].shape[0]
+        if n + len(o) > cap:
+            new_cap = max(2 * cap, n + len(o))
+            dev["o"] = jnp.zeros((new_cap, o.shape[1]), jnp.float32).at[:n].set(dev["o"][:n])
+            dev["u"] = jnp.zeros((new_cap, u.shape[1]), jnp.float32).at[:n].set(dev["u"][:n])
+        dev["o"] = jax.lax.dynamic_update_slice_in_dim(dev["o"], jnp.asarray(o), n, axis=0)
+        dev["u"] = jax.lax.dynamic_update_slice_in_dim(dev["u"], jnp.asarray(u), n, axis=0)
+        dev["n"] = n + len(o)
+
     def fit(params, steps, seed):
-        o, u = jnp.asarray(np.concatenate(data_o)), jnp.asarray(np.concatenate(data_u))
         t0 = time.time()
-        p, losses = distill.bc_train(params, o, u, sac_cfg=sac_cfg,
+        p, losses = distill.bc_train(params, dev["o"], dev["u"], jnp.int32(dev["n"]), sac_cfg=sac_cfg,
                                      bc_cfg=dataclasses.replace(bc_cfg, steps=steps, seed=seed))
-        return p, np.asarray(losses), int(o.shape[0]), time.time() - t0
+        return p, np.asarray(losses), dev["n"], time.time() - t0
 
     agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
     params, curve = agent.actor_params, []
@@ -178,7 +190,7 @@ def main(argv=None):
                "checkpoint": str(ckpt), "stage": stage, "complete": final is not None,
                "backend": jax.default_backend(),
                "teacher": {"episodes": args.episodes, "sum_error_per_iteration": (100 * sums.mean(axis=1)).tolist(),
-                           "transitions": int(len(data_o[0])), "aborted": int(aborted.sum()), "wall_s": teacher_s},
+                           "transitions": int(len(teacher_o)), "aborted": int(aborted.sum()), "wall_s": teacher_s},
                "validation_baseline": {"sum_error": base_val, "abort_frac": base_abort},
                "rounds": curve, "dagger_rounds_done": len(curve), "final": final, "wall_s": clock(),
                **provenance.provenance(config, [args.seed, bc_cfg.seed])}
@@ -198,15 +210,15 @@ def main(argv=None):
             o, uu = de.masked_pairs(res, tapes[sel])
             o_r.append(o)
             u_r.append(uu)
-        data_o.append(np.concatenate(o_r))
-        data_u.append(np.concatenate(u_r))
+        o_r, u_r = np.concatenate(o_r), np.concatenate(u_r)
+        append(o_r, u_r)
         row = {"round": r, "fit_transitions": n_fit, "bc_wall_s": bc_s, "loss_last_100": float(losses[-100:].mean()),
                "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v,
                "wall_s": t_clone}
         curve.append(row)
         save(params, f"round {r} clone")
         print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
-              f"aborts {va:.2f}); +{len(data_o[-1])} states ({clock():.0f} s)", flush=True)
+              f"aborts {va:.2f}); +{len(o_r)} states ({clock():.0f} s)", flush=True)
 
     params, losses, n_fit, bc_s = fit(agent.actor_params if args.final_init == "fresh" or not curve else params,
                                       bc_cfg.steps, bc_cfg.seed)

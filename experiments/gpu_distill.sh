@@ -17,6 +17,11 @@ V[payload]=""                                  # the default randomisation: dist
 V[nopayload]="--override env.payload_kg=0,0"   # never attaches a payload (the "unseen payload" row)
 V[payload_256]="--override sac.actor_hidden_sizes=256,256"                        # a wider actor
 V[nopayload_256]="--override env.payload_kg=0,0 --override sac.actor_hidden_sizes=256,256"
+# a residual on the PI law tuned over 0 and 0.9 kg (results/pi_baseline/pi_baseline_robust.json): ILC teaches
+# the policy's part on top of it, with the policy's full authority (residual_scale 1)
+RESID="--override mdp.base_kp=0.4 --override mdp.base_ki=0.3 --override sac.actor_hidden_sizes=256,256"
+V[resid_256]="$RESID"
+V[resid_256_nopayload]="$RESID --override env.payload_kg=0,0"
 NAMES=("$@"); [ ${#NAMES[@]} -eq 0 ] && NAMES=(payload nopayload)
 FRAC=$(python3 -c "print(min(0.9, 0.92 / ${#NAMES[@]}))")
 command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader

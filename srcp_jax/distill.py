@@ -176,11 +176,12 @@ def mode_error(actor_params, sac_cfg: sac.SACConfig, obs, u):
 
 
 @functools.partial(jax.jit, static_argnames=("sac_cfg", "bc_cfg"))
-def bc_train(actor_params, obs, u, *, sac_cfg: sac.SACConfig, bc_cfg: BCConfig):
-    """`bc_cfg.steps` Adam steps on random minibatches of (obs (N, 112), u (N, 7)).
+def bc_train(actor_params, obs, u, n=None, *, sac_cfg: sac.SACConfig, bc_cfg: BCConfig):
+    """`bc_cfg.steps` Adam steps on random minibatches of (obs (N, 112), u (N, 7)), drawn from the
+    first n rows (default all; a traced n lets a growing buffer of fixed capacity reuse one compile).
     Returns (actor_params, per-step losses)."""
     opt = optax.adam(bc_cfg.lr)
-    n = obs.shape[0]
+    n = obs.shape[0] if n is None else n
 
     def body(carry, key):
         params, opt_state = carry
