@@ -16,6 +16,7 @@ declare -A V
 V[payload]=""                                  # the default randomisation: disturbances and a hand payload U(0, 1.5) kg
 V[nopayload]="--override env.payload_kg=0,0"   # never attaches a payload (the "unseen payload" row)
 V[payload_256]="--override sac.actor_hidden_sizes=256,256"                        # a wider actor
+V[payload_256_s1]="--override sac.actor_hidden_sizes=256,256 --seed 1 --override bc.seed=1"   # its second seed
 V[nopayload_256]="--override env.payload_kg=0,0 --override sac.actor_hidden_sizes=256,256"
 # a residual on the PI law tuned over 0 and 0.9 kg (results/pi_baseline/pi_baseline_robust.json): ILC teaches
 # the policy's part on top of it, with the policy's full authority (residual_scale 1)
