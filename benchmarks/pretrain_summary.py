@@ -1,4 +1,5 @@
-"""benchmarks/results/pretrain.json from a GPU pretraining run (experiments/gpu_pretrain.sh output)
+"""benchmarks/results/pretrain.json from a GPU pretraining run (experiments/gpu_pretrain.sh output, or
+a distillation in MJX, experiments/distill_ilc_mjx.py / gpu_distill.sh: a folder with its distill.json)
 and, optionally, the zero-shot real-robot evaluation of its checkpoint (experiments/evaluate.py
 --policy ... JSON).
 
@@ -25,7 +26,30 @@ import numpy as np
 from srcp_jax import provenance
 
 
+def distill_row(run: str) -> dict:
+    """A distillation's row: its validation curve is one point per DAgger round (and the final clone),
+    wall-clock from the start of the command, compile included; one seed."""
+    d = json.load(open(os.path.join(run, "distill.json")))
+    pts = [(r["wall_s"], r["improvement_x"]) for r in d["rounds"]]
+    if d.get("final"):
+        pts.append((d["final"]["wall_s"], d["final"]["improvement_x"]))
+    first = lambda x: next((w for w, i in pts if i >= x), None)  # noqa: E731
+    cfg = d.get("config", {})
+    return {"device": d["device"], "method": "ILC distilled in MJX (DAgger, no real data)", "seeds": 1,
+            "num_envs": cfg.get("batch"), "episodes": cfg.get("episodes"),
+            "wallclock_s": {"to_2x": first(2.0), "to_3x": first(3.0), "to_4x": first(4.0), "total": d["wall_s"]},
+            "compile_s": None, "improvement_x": pts[-1][1], "improvement_x_per_seed": [pts[-1][1]],
+            "teacher_wall_s": d["teacher"]["wall_s"], "dagger_rounds": d["dagger_rounds_done"],
+            "git_commit_of_run": d.get("git_commit"), "curve": [{"wall_s": w, "improvement_x": [i]} for w, i in pts],
+            "source": run}
+
+
 def row_of(run: str, zero_shot: str | None) -> dict:
+    if os.path.exists(os.path.join(run, "distill.json")) and not os.path.exists(os.path.join(run, "summary.json")):
+        row = distill_row(run)
+        if zero_shot:
+            row.update(_zero_shot(zero_shot))
+        return row
     s = json.load(open(os.path.join(run, "summary.json")))
     evals = [json.loads(line) for line in open(os.path.join(run, "evals.jsonl")) if line.strip()]
     # wall_s counts from the first call of a resumed run (`wall_s_cumulative`; older runs: wall_s)
@@ -50,20 +74,24 @@ def row_of(run: str, zero_shot: str | None) -> dict:
            "randomize": (cfg.get("env", {}) or {}).get("randomize") if isinstance(cfg, dict) else None,
            "git_commit_of_run": s.get("git_commit"), "curve": curve, "source": run}
     if zero_shot:
-        z = json.load(open(zero_shot))
-        by = {}
-        for e in z["entries"]:
-            by.setdefault(e["payload_kg"], {})[e["controller"]] = e
-        row["zero_shot_real_improvement_x"] = {
-            f"payload_{p:g}": d["id"]["sum_error_1e-2rad"] / d["id+SRCP"]["sum_error_1e-2rad"]
-            for p, d in by.items() if "id" in d and "id+SRCP" in d}
-        row["zero_shot_source"] = zero_shot
+        row.update(_zero_shot(zero_shot))
     return row
+
+
+def _zero_shot(zero_shot: str) -> dict:
+    z = json.load(open(zero_shot))
+    by = {}
+    for e in z["entries"]:
+        by.setdefault(e["payload_kg"], {})[e["controller"]] = e
+    return {"zero_shot_real_improvement_x": {f"payload_{p:g}": d["id"]["sum_error_1e-2rad"] / d["id+SRCP"]["sum_error_1e-2rad"]
+                                             for p, d in by.items() if "id" in d and "id+SRCP" in d},
+            "zero_shot_source": zero_shot}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", action="append", required=True, help="pretraining output dir (summary.json, evals.jsonl)")
+    ap.add_argument("--run", action="append", required=True,
+                    help="pretraining output dir (summary.json, evals.jsonl), or a distillation's (distill.json)")
     ap.add_argument("--zero-shot", action="append", default=[], help="evaluate.py --policy JSON, one per --run or none")
     ap.add_argument("--note", action="append", default=[], help="free text stored in the row, one per --run or none")
     ap.add_argument("--out", default="benchmarks/results/pretrain.json")
@@ -83,7 +111,7 @@ def main(argv=None):
     print("device | seeds | envs | to 2x s | to 3x s | compile s | final improvement | zero-shot real")
     for r in rows:
         print(f"{r['device'][:30]} | {r['seeds']} | {r['num_envs']} | {r['wallclock_s']['to_2x']} | {r['wallclock_s']['to_3x']} | "
-              f"{r['compile_s']:.0f} | {r['improvement_x']:.2f}x | {r.get('zero_shot_real_improvement_x')}")
+              f"{r['compile_s'] if r['compile_s'] is None else round(r['compile_s'])} | {r['improvement_x']:.2f}x | {r.get('zero_shot_real_improvement_x')}")
 
 
 if __name__ == "__main__":
