@@ -56,7 +56,7 @@ from srcp_jax.agents import sac
 from srcp_jax.cli import non_negative_float, non_negative_int, one_line, positive_int
 from srcp_jax.training import online_state as ost
 
-SRCP_PLUS = ("mdp.correct_velocity=false", "sac.beta_param_scale=300", "mdp.err_scale_mult=2")
+SRCP_PLUS = distill.SRCP_PLUS_OVERRIDES
 
 
 def build_parser():

@@ -49,7 +49,7 @@ from srcp_jax.envs import registry
 from srcp_jax.envs.mjx_env import RandomizationConfig
 from srcp_jax.training import online_state as ost
 
-SRCP_PLUS = ("mdp.correct_velocity=false", "sac.beta_param_scale=300", "mdp.err_scale_mult=2")
+SRCP_PLUS = distill.SRCP_PLUS_OVERRIDES
 # The SRCP+ pretraining randomisation (experiments/gpu_sweep.sh): payload-sized disturbances, a hand payload.
 RANDOMIZATION = ("env.enabled=true", "env.link_mass=0.8,1.2", "env.disturbance_torque=0.5,6,3.5,4,1.3,1.3,0.2",
                  "env.payload_kg=0,1.5")

@@ -42,6 +42,9 @@ from srcp_jax.agents import sac
 from srcp_jax.configs import Config
 
 NJ = mdp.NUM_JOINTS
+# The SRCP+ options both distillation CLIs start from (7-d action, a Beta that can concentrate,
+# error scale x2); their --override settings come after these.
+SRCP_PLUS_OVERRIDES = ("mdp.correct_velocity=false", "sac.beta_param_scale=300", "mdp.err_scale_mult=2")
 
 
 def check_mdp(mdp_cfg: mdp.MDPConfig) -> None:
