@@ -52,14 +52,14 @@ from srcp_jax.eval_jobs import evaluate_spec, method_summary, pooled  # noqa: E4
 
 # The best shipped policy (models/, experiments/ship_policy.py): the quick preset's 'shipped' and
 # 'shipped_ft' methods start from it.
-BEST_MODEL = "models/srcp_plus_pretrained_zero_shot_cpu"
+BEST_MODEL = "models/srcp_plus_distilled_mjx_nopayload"
 # The PI reference-correction baselines (experiments/pi_baseline.py; gains tuned on training
 # trajectories only): a column in every table.
 PI_JSONS = ("results/pi_baseline/pi_baseline.json", "results/pi_baseline/pi_baseline_robust.json")
 PRESETS = {
-    # quick: a 2-core CPU in under 15 minutes: the best shipped policy zero-shot and after a short
-    # online fine-tune on the real robot, next to the baseline and the PI baselines (1 seed)
-    "quick": dict(seeds=1, episodes=400, methods="shipped,shipped_ft", test_n=30, record_n=60, fit_epochs=600,
+    # quick: a 2-core CPU in under 15 minutes: the best shipped policy zero-shot, next to the baseline,
+    # the PI baselines and ILC (SAC fine-tuning of this policy, method shipped_ft, collapses: docs/results.md)
+    "quick": dict(seeds=1, episodes=400, methods="shipped", test_n=30, record_n=60, fit_epochs=600,
                   ii_episodes=150, eval_every=50, eval_trajectories=5, jobs=2, extra_hidden_seed=1, ft_episodes=100),
     # full: the paper's protocol (3 seeds, 1000 real trajectories, 100 test trajectories)
     "full": dict(seeds=3, episodes=1000, methods="random,informed,mjx", test_n=100, record_n=200,
