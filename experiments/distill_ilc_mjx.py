@@ -23,7 +23,8 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
    online checkpoint <out>/ckpt.
 
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
-wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>.
+wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>, and
+refuses an <out> that already holds a distillation.
 """
 
 from __future__ import annotations
@@ -116,6 +117,8 @@ def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
     cfgs, applied, spec = configs(ap, args)
+    if os.path.exists(os.path.join(args.out, "distill.json")):
+        ap.error(f"--out {args.out} already holds a distillation (distill.json); use another --out")
     if args.episodes % args.batch:
         ap.error(f"--episodes {args.episodes} must be a multiple of --batch {args.batch} (one compiled batch size)")
     sac_cfg, bc_cfg, mdp_cfg, ilc_cfg = cfgs["sac"], cfgs["bc"], cfgs["mdp"], cfgs["ilc"]

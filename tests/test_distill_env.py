@@ -90,6 +90,17 @@ def test_cli_on_the_toy_env_writes_a_loadable_policy_that_beats_the_baseline(tmp
     assert corr.mdp_cfg.correct_velocity is False
 
 
+def test_cli_refuses_an_out_that_holds_a_distillation(tmp_path, capsys):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "distill.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        _main(["--env", "toy", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert "already holds a distillation" in err and "\n" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["distill.json"] and (out / "distill.json").read_text() == "{}"
+
+
 @pytest.mark.parametrize("argv, msg", [
     (["--env", "toy", "--override", "env.payload_kg=0,1"], "apply to --env mjx only"),
     (["--env", "toy", "--override", "mdp.correct_velocity=true"], "correct_velocity=false"),
