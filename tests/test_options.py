@@ -280,6 +280,20 @@ def test_fine_tuning_keeps_the_checkpoints_objective(monkeypatch):
     assert "target_entropy_concentration" not in info["objective_from_checkpoint"]
 
 
+def test_fine_tuning_takes_a_temperature_the_user_sets(monkeypatch):
+    """The checkpoint's temperature is carried, unless sac.init_temperature is given: then that."""
+    from srcp_jax import policy as policy_lib
+    from srcp_jax.training import online
+
+    pre = sac.create_agent(jax.random.PRNGKey(0), sac.SACConfig(action_size=7, init_temperature=0.2))
+    monkeypatch.setattr(policy_lib, "load_agent_any", lambda path, seed_index=0: (pre, mdp.MDPConfig()))
+    ft = sac.SACConfig(action_size=7, init_temperature=0.01)
+    agent, _, info = online.init_agent("checkpoint", ft, 0, "ckpt")
+    assert float(agent.alpha) == pytest.approx(0.2) and info["alpha"] == pytest.approx(0.2)
+    agent, _, info = online.init_agent("checkpoint", ft, 0, "ckpt", explicit={"init_temperature"})
+    assert float(agent.alpha) == pytest.approx(0.01) and info["pretrained_alpha"] == pytest.approx(0.2)
+
+
 def test_random_payload_robot_hangs_a_new_mass_before_each_episode():
     from srcp_jax.robots import RandomPayloadRobot
 

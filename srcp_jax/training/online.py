@@ -101,7 +101,8 @@ def init_agent(kind: str, sac_cfg: sac.SACConfig, seed: int, checkpoint: Optiona
     online checkpoint: actor, critics, targets, alpha carried by `checkpoint.handoff`). From a
     checkpoint the networks and the objective (`checkpoint.OBJECTIVE_FIELDS`: target entropy,
     discount, reward scale) are the checkpoint's, except objective fields named in `explicit`
-    (the SACConfig fields the user set); the LR schedule is `sac_cfg`'s (batch size and replay are
+    (the SACConfig fields the user set); the temperature is the checkpoint's unless
+    `init_temperature` is in `explicit`; the LR schedule is `sac_cfg`'s (batch size and replay are
     the OnlineConfig's)."""
     if kind == "random":
         return sac.create_agent(jax.random.PRNGKey(seed), sac_cfg), None, {"init": "random"}
@@ -114,9 +115,12 @@ def init_agent(kind: str, sac_cfg: sac.SACConfig, seed: int, checkpoint: Optiona
     cfg = dataclasses.replace(sac_cfg, **{k: getattr(pre.cfg, k) for k in (*ckpt_lib._NETWORK_FIELDS, *carried)})
     h = ckpt_lib.handoff(pre, keep_optimizer=keep_optimizer, keep_lr_phase=keep_lr_phase, cfg=cfg,
                          rng=jax.random.PRNGKey(seed))
-    return h.agent, mdp_cfg, {"init": "checkpoint", "checkpoint": str(checkpoint), "seed_index": seed_index,
+    agent = h.agent
+    if "init_temperature" in explicit:  # a temperature the user set replaces the checkpoint's
+        agent = agent.replace(log_alpha=jnp.asarray(np.log(cfg.init_temperature), jnp.float32))
+    return agent, mdp_cfg, {"init": "checkpoint", "checkpoint": str(checkpoint), "seed_index": seed_index,
                               "keep_optimizer": keep_optimizer, "keep_lr_phase": keep_lr_phase,
-                              "pretrained_alpha": float(pre.alpha),
+                              "pretrained_alpha": float(pre.alpha), "alpha": float(agent.alpha),
                               "objective_from_checkpoint": {k: getattr(pre.cfg, k) for k in carried}}
 
 
