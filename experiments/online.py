@@ -18,7 +18,8 @@ validation set (never the test set). The robot is `RealRobot(hidden_seed=--hidde
 payload_kg=--payload)`; the loop only sends corrected reference points and reads encoders.
 
 --override key=value sets an OnlineConfig ('online.' prefix), SACConfig ('sac.') or MDPConfig
-('mdp.', fresh runs from random init only; a checkpoint's MDP is kept) field; without a prefix
+('mdp.', fresh runs from random init only; a checkpoint's MDP is kept) field; from a checkpoint
+its temperature is kept unless sac.init_temperature is given; without a prefix
 the first config that has the field. The loop's minibatch, replay and start are OnlineConfig's:
 online.batch_size, online.replay_capacity, online.learning_starts (the older sac.* spellings of
 these three mean the same and are applied as online.*). --faults key=value sets a
