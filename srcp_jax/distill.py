@@ -58,10 +58,11 @@ def policy_bound(mdp_cfg: mdp.MDPConfig) -> np.ndarray:
     return np.asarray(mdp.a_max(mdp_cfg))[:NJ].astype(np.float64) * mdp_cfg.residual_scale
 
 
-def tape_from_correction(mdp_cfg: mdp.MDPConfig, d: np.ndarray) -> np.ndarray:
-    """The policy's part of the correction d (T-1, 7), before the filter -> raw action u in [0, 1]."""
+def tape_from_correction(mdp_cfg: mdp.MDPConfig, d, xp=np):
+    """The policy's part of the correction d (..., 7), before the filter -> raw action u in [0, 1].
+    xp: the array module (numpy on the robot, jax.numpy for a batch of env episodes)."""
     b = policy_bound(mdp_cfg)
-    return np.clip((np.asarray(d) / b + 1.0) / 2.0, 0.0, 1.0)
+    return xp.clip((xp.asarray(d) / b + 1.0) / 2.0, 0.0, 1.0)
 
 
 def ilc_tape(mdp_cfg: mdp.MDPConfig, make_robot, q_ref: np.ndarray, qd_ref: np.ndarray, cfg: ilc.ILCConfig):

@@ -80,9 +80,7 @@ def _runner(env, use_policy: bool, sac_cfg):
         _, _, _, out = jax.lax.while_loop(lambda c: (c[2] < n_steps) & jnp.any(c[1]), body,
                                           (s, jnp.ones((B,), bool), jnp.int32(0), out))
         n = jnp.maximum(jnp.sum(out["alive"], axis=1), 1)
-        out["sum_err"] = jnp.sum(out["err_q"], axis=1) / n  # Σ_j time-averaged |Δq_j| (rad)
-        out["n_steps"] = jnp.sum(out["alive"], axis=1)
-        del out["err_q"]
+        out["sum_err"] = jnp.sum(out.pop("err_q"), axis=1) / n  # Σ_j time-averaged |Δq_j| (rad)
         return out
 
     return run
@@ -94,7 +92,7 @@ def run_episodes(env, keys, noise_keys, trajs, *, tape=None, actor_params=None, 
     `actor_params` is given, the policy's mode. Returns arrays: q_read (B, H, 7) the reading at
     each point (0 where not reached), alive (B, H-1) step t was sent, u (B, H-1, A) the actions
     sent, obs (B, H-1, obs) the states seen, sum_err (B,) Σ joint error (rad),
-    aborted (B,), n_steps (B,)."""
+    aborted (B,)."""
     use_policy = actor_params is not None
     if use_policy == (tape is not None):
         raise ValueError("run_episodes needs exactly one of tape and actor_params")
@@ -143,11 +141,6 @@ def ilc_step(cfg: ilc.ILCConfig, bound, d, e_point, length, gain):
     return jnp.clip(x, -bound, bound)
 
 
-def _u_of(mdp_cfg, d):
-    b = jnp.asarray(distill.policy_bound(mdp_cfg), jnp.float32)
-    return jnp.clip((d / b + 1.0) / 2.0, 0.0, 1.0)
-
-
 def point_errors(env, trajs, res) -> jnp.ndarray:
     """(B, H, 7) q_ref - reading at every point reached (0 at point 0 and past the last reading)."""
     q_ref = env.bank_q[jnp.asarray(trajs)][..., :NJ]
@@ -173,7 +166,7 @@ def ilc_tapes(env, keys, trajs, cfg: ilc.ILCConfig, *, noise_seed: int = 0):
     sums = []
     for k in range(cfg.iterations + 1):
         nk = jax.vmap(lambda key: jax.random.fold_in(key, noise_seed * 1000 + k))(jnp.asarray(keys))
-        res = run_episodes(env, keys, nk, trajs, tape=_u_of(mdp_cfg, d))
+        res = run_episodes(env, keys, nk, trajs, tape=distill.tape_from_correction(mdp_cfg, d, jnp))
         sums.append(np.asarray(res["sum_err"]))
         if k == cfg.iterations:
             break
@@ -187,7 +180,7 @@ def ilc_tapes(env, keys, trajs, cfg: ilc.ILCConfig, *, noise_seed: int = 0):
         ok_e = jnp.where(~ab[:, None, None], e, ok_e)
         has_ok = has_ok | ~ab
         d = step(base_d, base_e, length, gain)
-    return _u_of(mdp_cfg, d), res, np.stack(sums)
+    return distill.tape_from_correction(mdp_cfg, d, jnp), res, np.stack(sums)
 
 
 def masked_pairs(res, tape) -> tuple[np.ndarray, np.ndarray]:
