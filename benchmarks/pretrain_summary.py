@@ -26,22 +26,25 @@ import numpy as np
 from srcp_jax import provenance
 
 
+def first_wall(curve: list, x: float, agg=np.mean):
+    """Wall-clock of the first curve point whose improvement (aggregated over seeds) reaches x; None if none."""
+    return next((c["wall_s"] for c in curve if agg(c["improvement_x"]) >= x), None)
+
+
 def distill_row(run: str) -> dict:
     """A distillation's row: its validation curve is one point per DAgger round (and the final clone),
     wall-clock from the start of the command, compile included; one seed."""
     d = json.load(open(os.path.join(run, "distill.json")))
-    pts = [(r["wall_s"], r["improvement_x"]) for r in d["rounds"]]
-    if d.get("final"):
-        pts.append((d["final"]["wall_s"], d["final"]["improvement_x"]))
-    first = lambda x: next((w for w, i in pts if i >= x), None)  # noqa: E731
+    curve = [{"wall_s": r["wall_s"], "improvement_x": [r["improvement_x"]]}
+             for r in d["rounds"] + ([d["final"]] if d.get("final") else [])]
     cfg = d.get("config", {})
     return {"device": d["device"], "method": "ILC distilled in MJX (DAgger, no real data)", "seeds": 1,
             "num_envs": cfg.get("batch"), "episodes": cfg.get("episodes"),
-            "wallclock_s": {"to_2x": first(2.0), "to_3x": first(3.0), "to_4x": first(4.0), "total": d["wall_s"]},
-            "compile_s": None, "improvement_x": pts[-1][1], "improvement_x_per_seed": [pts[-1][1]],
+            "wallclock_s": {**{f"to_{x}x": first_wall(curve, x) for x in (2, 3, 4)}, "total": d["wall_s"]},
+            "compile_s": None, "improvement_x": curve[-1]["improvement_x"][0],
+            "improvement_x_per_seed": curve[-1]["improvement_x"],
             "teacher_wall_s": d["teacher"]["wall_s"], "dagger_rounds": d["dagger_rounds_done"],
-            "git_commit_of_run": d.get("git_commit"), "curve": [{"wall_s": w, "improvement_x": [i]} for w, i in pts],
-            "source": run}
+            "git_commit_of_run": d.get("git_commit"), "curve": curve, "source": run}
 
 
 def row_of(run: str, zero_shot: str | None) -> dict:
@@ -57,17 +60,12 @@ def row_of(run: str, zero_shot: str | None) -> dict:
               "improvement_x": e["per_seed"]["eval/improvement_x"],
               "joint_err_sum_1e2rad": e["per_seed"]["eval/joint_err_sum_1e2rad"]} for e in evals]
 
-    def first(x, agg=np.mean):
-        for c in curve:
-            if agg(c["improvement_x"]) >= x:
-                return c["wall_s"]
-        return None
-
     cfg = s.get("config", {})
     pcfg = cfg.get("pretrain", {}) if isinstance(cfg, dict) else {}
     row = {"device": s["device"], "seeds": len(curve[-1]["improvement_x"]), "num_envs": pcfg.get("num_envs"),
-           "wallclock_s": {"to_2x": first(2.0), "to_3x": first(3.0), "to_4x": first(4.0),
-                           "best_seed_to_3x": first(3.0, np.max), "best_seed_to_4x": first(4.0, np.max),
+           "wallclock_s": {"to_2x": first_wall(curve, 2.0), "to_3x": first_wall(curve, 3.0),
+                           "to_4x": first_wall(curve, 4.0), "best_seed_to_3x": first_wall(curve, 3.0, np.max),
+                           "best_seed_to_4x": first_wall(curve, 4.0, np.max),
                            "total": s.get("wallclock_cumulative_s", s["wallclock_s"])},
            "compile_s": s["compile_s"], "improvement_x": float(np.mean(curve[-1]["improvement_x"])),
            "improvement_x_per_seed": curve[-1]["improvement_x"], "env_steps_per_seed": s["env_steps_per_seed"],
