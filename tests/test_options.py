@@ -348,3 +348,50 @@ def test_actor_prior_weight_adds_the_pull_of_the_beta_mean_toward_half():
     assert "actor_prior_weight" not in sac.SACConfig().to_dict()
     with pytest.raises(ValueError, match="actor_prior_weight"):
         sac.SACConfig(actor_prior_weight=-1.0)
+
+
+def test_actor_bc_weight_adds_the_pull_of_the_beta_mean_toward_the_batch_action():
+    cfg0 = sac.SACConfig(action_size=7, actor_head_init="zeros")
+    cfg = dataclasses.replace(cfg0, actor_bc_weight=3.0)
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg0)
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (4, 112))
+    key = jax.random.PRNGKey(2)
+    # a zero head's mean is 0.5 everywhere: a batch action of 0.7 on every dimension costs
+    # 3 * 7 * 0.2^2 = 0.84 per row
+    action = jnp.full((4, 7), 0.7)
+    l0, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, cfg0, action)
+    l1, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, cfg, action)
+    assert float(l1 - l0) == pytest.approx(0.84, rel=1e-5)
+    with pytest.raises(ValueError, match="batch's action"):
+        sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, cfg)
+    # the update passes the replay batch's action: a step of the pulled actor moves its mean toward it
+    batch = sac.Transition(obs=obs, action_u=action, reward=jnp.zeros(4), next_obs=obs, terminal=jnp.zeros(4),
+                           truncated=jnp.zeros(4))
+    pulled = sac.create_agent(jax.random.PRNGKey(0), dataclasses.replace(cfg, actor_bc_weight=1e4))
+    after, _ = sac.update(pulled, batch)
+    m = sac.apply_policy(cfg, after.actor_params, obs).mean()
+    assert float(jnp.min(m)) > 0.5
+    assert "actor_bc_weight" not in sac.SACConfig().to_dict()
+    with pytest.raises(ValueError, match="actor_bc_weight"):
+        sac.SACConfig(actor_bc_weight=-1.0)
+
+
+def test_explore_concentration_scale_keeps_the_mean_and_shrinks_the_spread():
+    base = sac.SACConfig(action_size=7, beta_param_scale=300.0)
+    agent = sac.create_agent(jax.random.PRNGKey(0), base)
+    obs = jnp.tile(jax.random.uniform(jax.random.PRNGKey(1), (1, 112)), (4000, 1))
+    m = sac.apply_policy(base, agent.actor_params, obs[:1]).mean()[0]
+    keys = jax.random.PRNGKey(3)
+    u1 = sac.act(agent.actor_params, obs, keys, cfg=base)
+    u100 = sac.act(agent.actor_params, obs, keys, cfg=dataclasses.replace(base, explore_concentration_scale=100.0))
+    # Beta(k a, k b) has the mean a / (a + b) and, for large a + b, about 1/k of the variance
+    assert np.allclose(np.mean(u100, axis=0), m, atol=2e-3)
+    ratio = np.var(u100, axis=0) / np.var(u1, axis=0)
+    assert np.all((ratio > 0.005) & (ratio < 0.02))
+    # the mode and the SAC losses are the policy's own
+    assert np.array_equal(sac.act(agent.actor_params, obs[:2], keys, True, cfg=base),
+                          sac.act(agent.actor_params, obs[:2], keys, True,
+                                  cfg=dataclasses.replace(base, explore_concentration_scale=100.0)))
+    assert "explore_concentration_scale" not in sac.SACConfig().to_dict()
+    with pytest.raises(ValueError, match="explore_concentration_scale"):
+        sac.SACConfig(explore_concentration_scale=0.0)

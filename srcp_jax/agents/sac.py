@@ -104,6 +104,13 @@ class SACConfig(configs.Config):
     # Option beyond the paper: the actor loss adds this weight x sum_d (m_d - 0.5)^2, m the Beta mean
     # (a tanh-Gaussian's mode), a pull toward u = 0.5: no correction, with a residual MDP the base law.
     actor_prior_weight: float = 0.0
+    # Option beyond the paper: the actor loss adds this weight x sum_d (m_d - a_d)^2, a the replay
+    # batch's action: a pull toward the behaviour in the buffer (TD3+BC's anchor), so a fine-tune
+    # from a distilled policy stays near it while the critic learns.
+    actor_bc_weight: float = 0.0
+    # Option beyond the paper: training actions are sampled from Beta(k alpha, k beta) (same mean,
+    # variance / ~k; a tanh-Gaussian's scale / sqrt(k)). The SAC losses use the policy itself.
+    explore_concentration_scale: float = 1.0
     # The loops' data flow (batch size, replay capacity, learning starts, utd) is theirs:
     # `training.online_state.OnlineConfig`, `training.pretrain.PretrainConfig`.
 
@@ -140,7 +147,8 @@ class SACConfig(configs.Config):
         return configs.from_dict(cls, d, legacy=LEGACY_FIELDS)
 
 
-OPTION_FIELDS = ("actor_head_init", "actor_delay_updates", "actor_prior_weight")
+OPTION_FIELDS = ("actor_head_init", "actor_delay_updates", "actor_prior_weight", "actor_bc_weight",
+                 "explore_concentration_scale")
 
 
 # Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
@@ -155,13 +163,14 @@ LEGACY_FIELDS = {"utd": "unused; the online loop's is OnlineConfig.utd",
 
 _POSITIVE_INTS = ("obs_size", "action_size", "num_critics", "beta_num_proposals", "target_update_period",
                   "lr_period_updates")
-_POSITIVE_FLOATS = ("beta_param_scale", "init_temperature", "target_entropy_concentration", "lr_min", "lr_max",
+_POSITIVE_FLOATS = ("beta_param_scale", "init_temperature", "explore_concentration_scale", "target_entropy_concentration", "lr_min", "lr_max",
                     "adam_eps", "tanh_gaussian_min_std", "reward_scale")
 # field -> (low, high, low inclusive, high inclusive)
 _INTERVALS = {"discount": (0.0, 1.0, True, False), "tau": (0.0, 1.0, False, True),
               "beta_param_min": (0.0, 1.0, False, True), "sample_eps": (0.0, 0.5, False, False),
               "adam_b1": (0.0, 1.0, True, False), "adam_b2": (0.0, 1.0, True, False),
-              "actor_prior_weight": (0.0, float("inf"), True, False)}
+              "actor_prior_weight": (0.0, float("inf"), True, False),
+              "actor_bc_weight": (0.0, float("inf"), True, False)}
 
 
 def _range_error(cfg: SACConfig):
@@ -327,9 +336,10 @@ def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch:
     return loss, {"q_mean": jnp.mean(q), "target_q_mean": jnp.mean(target)}
 
 
-def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig):
+def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig, action=None):
     """mean_b [alpha * log pi(u|s) - min_i Q_i(s, u)], u ~ pi(.|s) reparameterised; plus
-    `actor_prior_weight` * mean_b sum_d (m_d(s) - 0.5)^2 when that option is on (SACConfig)."""
+    `actor_prior_weight` * mean_b sum_d (m_d(s) - 0.5)^2 and `actor_bc_weight` * mean_b
+    sum_d (m_d(s) - action_d)^2 (`action`: the batch's, needed then) when those options are on."""
     b = obs.shape[0]
     chex.assert_shape(obs, (b, cfg.obs_size))
     dist = apply_policy(cfg, actor_params, obs)
@@ -338,9 +348,13 @@ def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig):
     chex.assert_shape(log_prob, (b,))
     q = jnp.min(apply_critic(cfg, critic_params, obs, u), axis=0)
     loss = jnp.mean(alpha * log_prob - q)
+    m = dist.mean() if cfg.policy == "beta" else dist.mode()
     if cfg.actor_prior_weight > 0:
-        m = dist.mean() if cfg.policy == "beta" else dist.mode()
         loss = loss + cfg.actor_prior_weight * jnp.mean(jnp.sum(jnp.square(m - 0.5), axis=-1))
+    if cfg.actor_bc_weight > 0:
+        if action is None:
+            raise ValueError("actor_bc_weight > 0 needs the batch's action")
+        loss = loss + cfg.actor_bc_weight * jnp.mean(jnp.sum(jnp.square(m - action), axis=-1))
     return loss, {"log_prob": log_prob}
 
 
@@ -371,7 +385,7 @@ def update(agent: SACAgent, batch: Transition):
     critic_params = optax.apply_updates(agent.critic_params, c_updates)
 
     (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        agent.actor_params, critic_params, alpha, batch.obs, k_actor, cfg
+        agent.actor_params, critic_params, alpha, batch.obs, k_actor, cfg, batch.action_u
     )
     a_updates, actor_opt_state = opt.update(a_grads, agent.actor_opt_state, agent.actor_params)
     actor_params = optax.apply_updates(agent.actor_params, a_updates)
@@ -469,4 +483,8 @@ def act(agent_or_actor_params, obs, rng, deterministic: bool | str = False, cfg:
         return dist.mode() if deterministic == "mode" else dist.mean()
     if deterministic:
         return dist.mode()
+    k = cfg.explore_concentration_scale
+    if k != 1.0:  # a sharper behaviour policy, same mean (SACConfig)
+        dist = (dist.replace(alpha=k * dist.alpha, beta=k * dist.beta) if cfg.policy == "beta"
+                else dist.replace(scale=dist.scale / np.sqrt(k)))
     return dist.sample(_raw_key(rng))
