@@ -21,6 +21,8 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
 3. The final clone: bc.steps on all data, continuing from the last round's clone (--final-init fresh:
    from a fresh network), scored on the validation set, saved as an
    online checkpoint <out>/ckpt.
+4. The clone (a round's or the final one) with the lowest validation Σ is kept as <out>/best/ckpt,
+   rewritten whenever a later clone scores lower; distill.json's "best" says which it is.
 
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
 wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>, and
@@ -179,15 +181,22 @@ def main(argv=None):
               "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps, "final_init": args.final_init,
               "validation_n": args.validation_n, "seed": args.seed}
 
-    def save(params, stage, final=None):
+    best = {}  # the lowest-validation clone so far: stage, round, score, wall-clock, checkpoint
+
+    def save(params, stage, final=None, score=None):
         """The clone as an online checkpoint and distill.json so far (after every round, so that an
-        interrupted run keeps its latest clone)."""
+        interrupted run keeps its latest clone); a clone whose validation `score` beats the best so
+        far also goes to <out>/best."""
         info = {"init": "distilled from ILC in the MJX env (no real data)", "stage": stage,
                 "env": spec.resolved().to_dict(), "episodes": args.episodes, "dagger_rounds": len(curve)}
         st = ost.OnlineState(agent=agent.replace(actor_params=params), acting_params=params, episode=0,
                              transitions=0, updates=0, robot_time_s=0.0, eval_robot_time_s=0.0, wall_s=clock(),
                              sac_cfg=sac_cfg, mdp_cfg=mdp_cfg, ocfg=ost.OnlineConfig(), info=info)
         ckpt = ost.save_checkpoint(args.out, st, keep=1)
+        if score is not None and (not best or score < best["validation_sum_error"]):
+            best_ckpt = ost.save_checkpoint(os.path.join(args.out, "best"), st, keep=1)
+            best.update(stage=stage, round=len(curve) - 1 if final is None else None, validation_sum_error=score,
+                        improvement_x=base_val / score, wall_s=(final or curve[-1])["wall_s"], checkpoint=str(best_ckpt))
         out = {"method": "policy distilled from ILC in the MJX env (teacher on training episodes, DAgger; "
                          "no real data)",
                "checkpoint": str(ckpt), "stage": stage, "complete": final is not None,
@@ -195,7 +204,8 @@ def main(argv=None):
                "teacher": {"episodes": args.episodes, "sum_error_per_iteration": (100 * sums.mean(axis=1)).tolist(),
                            "transitions": int(len(teacher_o)), "aborted": int(aborted.sum()), "wall_s": teacher_s},
                "validation_baseline": {"sum_error": base_val, "abort_frac": base_abort},
-               "rounds": curve, "dagger_rounds_done": len(curve), "final": final, "wall_s": clock(),
+               "rounds": curve, "dagger_rounds_done": len(curve), "final": final, "best": dict(best) or None,
+               "wall_s": clock(),
                **provenance.provenance(config, [args.seed, bc_cfg.seed])}
         provenance.write_json(os.path.join(args.out, "distill.json"), out)
         return ckpt
@@ -219,7 +229,7 @@ def main(argv=None):
                "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v,
                "wall_s": t_clone}
         curve.append(row)
-        save(params, f"round {r} clone")
+        save(params, f"round {r} clone", score=v)
         print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
               f"aborts {va:.2f}); +{len(o_r)} states ({clock():.0f} s)", flush=True)
 
@@ -232,8 +242,9 @@ def main(argv=None):
     print(f"final clone: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "
           f"({base_val / v:.2f}x, aborts {va:.2f}) ({clock():.0f} s)", flush=True)
 
-    ckpt = save(params, "final clone", final)
-    print(f"wrote {ckpt} and {os.path.join(args.out, 'distill.json')}")
+    ckpt = save(params, "final clone", final, score=v)
+    print(f"wrote {ckpt} and {os.path.join(args.out, 'distill.json')}; the best clone on validation: "
+          f"{best['stage']}, {best['improvement_x']:.2f}x at {best['wall_s']:.0f} s ({best['checkpoint']})")
 
 
 if __name__ == "__main__":

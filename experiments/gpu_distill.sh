@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU command: ILC distilled into a policy in the MJX env alone (experiments/distill_ilc_mjx.py),
 # the variants named side by side on one GPU (one process each), each packed as $OUT/<variant>.tar.gz
-# (ckpt/, distill.json, log.txt) with $OUT/distill_gpu.json (the variants' curves). Prints a table last.
+# (ckpt/, best/ckpt/, distill.json, log.txt) with $OUT/distill_gpu.json (the variants' curves). Prints a table last.
 #   EPISODES=8192 BATCH=4096 TL=400 bash experiments/gpu_distill.sh [variant ...]   (default: payload nopayload)
 # TL: no DAgger round starts after TL seconds (the final fit still runs); KILL_S (560) stops a process,
 # whose latest round's clone and distill.json are then packed. NO_WHEELS=1 skips installing
@@ -55,5 +55,7 @@ for n, d in rows.items():
     t = d["teacher"]["sum_error_per_iteration"]
     rs = " ".join(f"{r['improvement_x']:.2f}@{r['wall_s']:.0f}" for r in d["rounds"])
     fin = f"{d['final']['improvement_x']:.2f}x" if d.get("final") else "(none)"
-    print(f"{n:<14} {t[0]:7.2f}->{t[-1]:6.2f} {d['validation_baseline']['sum_error']:6.2f} {rs}  {fin} {d['wall_s']:.0f}s")
+    b = d.get("best")
+    bst = f"best {b['improvement_x']:.2f}x ({b['stage']}, {b['wall_s']:.0f} s)" if b else "best (none)"
+    print(f"{n:<14} {t[0]:7.2f}->{t[-1]:6.2f} {d['validation_baseline']['sum_error']:6.2f} {rs}  {fin} {d['wall_s']:.0f}s {bst}")
 EOF

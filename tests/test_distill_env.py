@@ -88,6 +88,11 @@ def test_cli_on_the_toy_env_writes_a_loadable_policy_that_beats_the_baseline(tmp
 
     corr = policy.ReferenceCorrector.load(str(out / "ckpt"))
     assert corr.mdp_cfg.correct_velocity is False
+    # the best clone on validation is kept next to the last one, and is the lowest score seen
+    scores = [r["validation_sum_error"] for r in rep["rounds"]] + [rep["final"]["validation_sum_error"]]
+    assert rep["best"]["validation_sum_error"] == min(scores)
+    assert rep["best"]["stage"] == (["round 0 clone", "final clone"][int(np.argmin(scores))])
+    policy.ReferenceCorrector.load(str(out / "best" / "ckpt"))
 
 
 def test_cli_refuses_an_out_that_holds_a_distillation(tmp_path, capsys):
