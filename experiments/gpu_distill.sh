@@ -18,6 +18,7 @@ V[nopayload]="--override env.payload_kg=0,0"   # never attaches a payload (the "
 V[payload_256]="--override sac.actor_hidden_sizes=256,256"                        # a wider actor
 V[payload_256_s1]="--override sac.actor_hidden_sizes=256,256 --seed 1 --override bc.seed=1"   # its second seed
 V[nopayload_256]="--override env.payload_kg=0,0 --override sac.actor_hidden_sizes=256,256"
+V[nopayload_256_s1]="${V[nopayload_256]} --seed 1 --override bc.seed=1"   # its second seed
 # a residual on the PI law tuned over 0 and 0.9 kg (results/pi_baseline/pi_baseline_robust.json): ILC teaches
 # the policy's part on top of it, with the policy's full authority (residual_scale 1)
 RESID="--override mdp.base_kp=0.4 --override mdp.base_ki=0.3 --override sac.actor_hidden_sizes=256,256"
