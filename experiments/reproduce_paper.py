@@ -57,9 +57,9 @@ BEST_MODEL = "models/srcp_plus_distilled_mjx_nopayload"
 # trajectories only): a column in every table.
 PI_JSONS = ("results/pi_baseline/pi_baseline.json", "results/pi_baseline/pi_baseline_robust.json")
 PRESETS = {
-    # quick: a 2-core CPU in under 15 minutes: the best shipped policy zero-shot, next to the baseline,
-    # the PI baselines and ILC (SAC fine-tuning of this policy, method shipped_ft, collapses: docs/results.md)
-    "quick": dict(seeds=1, episodes=400, methods="shipped", test_n=30, record_n=60, fit_epochs=600,
+    # quick: a 2-core CPU in under 15 minutes: the best shipped policy zero-shot and after an anchored
+    # fine-tune of 100 real trajectories, next to the baseline, the PI baselines and ILC
+    "quick": dict(seeds=1, episodes=400, methods="shipped,shipped_ft", test_n=30, record_n=60, fit_epochs=600,
                   ii_episodes=150, eval_every=50, eval_trajectories=5, jobs=2, extra_hidden_seed=1, ft_episodes=100),
     # full: the paper's protocol (3 seeds, 1000 real trajectories, 100 test trajectories)
     "full": dict(seeds=3, episodes=1000, methods="random,informed,mjx", test_n=100, record_n=200,
@@ -68,7 +68,7 @@ PRESETS = {
 }
 PAYLOADS = (0.0, 0.9)
 LABELS = {"random": "B+SRCP", "informed": "B+SRCP+InformedInit", "mjx": "B+SRCP+MJX-pretrained",
-          "shipped": "B+shipped policy, zero-shot", "shipped_ft": "B+shipped policy, fine-tuned online"}
+          "shipped": "B+shipped policy, zero-shot", "shipped_ft": "B+shipped policy, anchored fine-tune"}
 TRAINED = ("random", "informed", "mjx", "shipped_ft")  # methods with online runs (seeds); 'shipped' has none
 MEAN_LABEL = " (Beta mean; beyond the paper)"  # suffix of the --mean-inference columns
 
@@ -497,15 +497,18 @@ class Pipeline:
         cmd = ["experiments/online.py", "--episodes", str(self.n_episodes[m]), "--seed", str(s),
                "--hidden-seed", str(args.hidden_seed), "--eval-every", str(cfg["eval_every"]),
                "--eval-trajectories", str(cfg["eval_trajectories"]), "--run-dir", self.run_dir(m, s), "--resume",
-               "--no-tqdm", "--cache-dir", args.cache_dir] + list(args.online_arg)
+               "--no-tqdm", "--cache-dir", args.cache_dir]
         if m == "informed":
             cmd += ["--init", "checkpoint", "--init-checkpoint", ii_ckpts[s]]
         elif m == "mjx":
             cmd += ["--init", "checkpoint", "--init-checkpoint", args.mjx_checkpoint,
                     "--init-seed-index", str(self.mjx_seed_index[s])]
-        elif m == "shipped_ft":
+        elif m == "shipped_ft":  # the anchored fine-tune: plain SAC from a clone collapses (docs/results.md)
+            from srcp_jax.training.online import ANCHORED_FINETUNE_OVERRIDES
+
             cmd += ["--init", "checkpoint", "--init-checkpoint", self.model_ckpt]
-        return cmd
+            cmd += [x for o in ANCHORED_FINETUNE_OVERRIDES for x in ("--override", o)]
+        return cmd + list(args.online_arg)  # the user's last, so that they win
 
     def online(self, ii_ckpts):
         cfg, n_episodes = self.cfg, self.n_episodes

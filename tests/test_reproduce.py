@@ -89,10 +89,13 @@ def test_pipeline_end_to_end_tiny_and_notebooks(tmp_path):
         assert x["other_hidden_seed"]["hidden_seed"] == 1
     assert s["methods"]["shipped"]["payload_0"]["sum_error_1e-2rad"]["n_seeds"] == 1
     assert s["methods"]["shipped_ft"]["online_episodes"] == 2 and "trajectories_to_2x" not in s["methods"]["shipped"]
+    # shipped_ft is the anchored fine-tune: its run's SAC config holds the pull toward the replay's actions
+    ft_cfg = json.loads((work / "runs" / "shipped_ft_s0" / "summary.json").read_text())["config"]
+    assert ft_cfg["sac"]["actor_bc_weight"] == 3000 and ft_cfg["sac"]["explore_concentration_scale"] == 100
     for f in ("tables.md", "fig3_tracking.png", "fig4_learning_curves.png"):
         assert (out / f).stat().st_size > 0
     md = (out / "tables.md").read_text()
     assert "Table I" in md and "B+SRCP+InformedInit" in md and "B+SRCP (Beta mean; beyond the paper)" in md and "position PD" in md and "velocity PD" in md
-    assert "PI (k_p 0.4, k_i 0.3; tuned at 0, 0.9 kg)" in md and "B+shipped policy, fine-tuned online" in md
+    assert "PI (k_p 0.4, k_i 0.3; tuned at 0, 0.9 kg)" in md and "B+shipped policy, anchored fine-tune" in md
     _exec_notebook(ROOT / "notebooks" / "reproduce_paper.ipynb", {"SRCP_RESULTS": str(out)})
     _exec_notebook(ROOT / "notebooks" / "baseline_eval.ipynb", {})

@@ -82,6 +82,14 @@ from srcp_jax.training.online_state import (  # noqa: F401
 
 _CHUNK = 8  # updates per `update_many` call (fixed shape: one compile)
 
+# A fine-tune that keeps a distilled policy (options beyond the paper, `--override` strings): sharp
+# training actions with the policy's mean, a critic warm-up of 2,000 updates, a target entropy near a
+# clone's (c = 150) with a small temperature, and a pull toward the replay's actions. lambda = 3000
+# was chosen on validation trajectories among 0, 300, 3000 and 30000 (docs/results.md).
+ANCHORED_FINETUNE_OVERRIDES = ("sac.explore_concentration_scale=100", "sac.actor_delay_updates=2000",
+                               "sac.target_entropy_concentration=150", "sac.init_temperature=0.001",
+                               "sac.actor_bc_weight=3000")
+
 
 # ------------------------------------------------------------------------------------------------
 # The trainer
