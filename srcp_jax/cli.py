@@ -150,6 +150,9 @@ def apply_pretrain_overrides(sac_cfg, pcfg, overrides, mdp_cfg=None, env_cfg=Non
     if bad and not full:
         raise ValueError(f"--override {bad[0].split('=', 1)[0].strip()}: not available here")
     cfgs, applied = apply_overrides(overrides, cfgs, refuse)
+    if cfgs["sac"].actor_bc_weight > 0 and cfgs["sac"].actor_bc_target == "init":
+        raise ValueError("--override sac.actor_bc_target=init: the anchor is an online run's first actor; "
+                         "pretraining has none (use actor_bc_target=replay)")
     if full:
         return cfgs["sac"], cfgs["pretrain"], cfgs["mdp"], cfgs["env"], applied
     return cfgs["sac"], cfgs["pretrain"], applied

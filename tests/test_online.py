@@ -193,6 +193,30 @@ def test_resume_equals_uninterrupted(tmp_path, slow_traj, short_traj):
 
 
 @pytest.mark.slow
+def test_the_init_anchor_is_the_first_actor_and_survives_a_resume(tmp_path, short_traj):
+    cfg = sac.SACConfig(actor_bc_weight=1.0, actor_bc_target="init")
+    train, ev = tset(short_traj, short_traj), tset(short_traj)
+    oc = online.OnlineConfig(episodes=2, eval_every=0, seed=3, learning_starts=1)
+    t1 = online.OnlineTrainer(_robot(), train, ev, tmp_path / "r", sac_cfg=cfg, mdp_cfg=MDP, ocfg=oc)
+    first = [np.asarray(x) for x in jax.tree.leaves(t1.state.agent.actor_params)]
+    assert (tmp_path / "r" / online.ANCHOR_FILE).is_file()
+    st = t1.train(stop_after_episodes=1)
+    assert st.updates > 0 and not all(np.array_equal(a, np.asarray(b))
+                                      for a, b in zip(first, jax.tree.leaves(st.agent.actor_params)))
+    t2 = online.OnlineTrainer(_robot(), train, ev, tmp_path / "r", sac_cfg=cfg, mdp_cfg=MDP, ocfg=oc, resume=True)
+    assert t2.resumed
+    for a, b in zip(first, jax.tree.leaves(t2.anchor_params)):  # the anchor is the first actor, not the latest
+        np.testing.assert_array_equal(a, np.asarray(b))
+    assert t2.train().episode == 2
+    (tmp_path / "r" / online.ANCHOR_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match="anchor_actor.npz is missing"):
+        online.OnlineTrainer(_robot(), train, ev, tmp_path / "r", sac_cfg=cfg, mdp_cfg=MDP, ocfg=oc, resume=True)
+    # without the option there is no anchor and no file
+    t3 = online.OnlineTrainer(_robot(), train, ev, tmp_path / "plain", sac_cfg=SAC, mdp_cfg=MDP, ocfg=oc)
+    assert t3.anchor_params is None and not (tmp_path / "plain" / online.ANCHOR_FILE).exists()
+
+
+@pytest.mark.slow
 def test_realtime_mode_runs_at_20hz_with_concurrent_learner(tmp_path, short_traj):
     train = tset(short_traj, neutral_move(0.05, 0.5))
     oc = online.OnlineConfig(episodes=2, eval_every=0, timing="realtime", learning_starts=LEARNING_STARTS)

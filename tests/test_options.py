@@ -376,6 +376,29 @@ def test_actor_bc_weight_adds_the_pull_of_the_beta_mean_toward_the_batch_action(
         sac.SACConfig(actor_bc_weight=-1.0)
 
 
+def test_actor_bc_target_init_pulls_toward_the_anchor_actors_mean():
+    cfg0 = sac.SACConfig(action_size=7, beta_param_scale=300.0)
+    agent = sac.create_agent(jax.random.PRNGKey(0), cfg0)
+    anchor = sac.create_agent(jax.random.PRNGKey(1), sac.SACConfig(action_size=7, actor_head_init="zeros"))
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (4, 112))
+    key = jax.random.PRNGKey(2)
+    # a zero-head anchor's mean is 0.5 everywhere: the pull toward it is the pull toward half
+    init = dataclasses.replace(cfg0, actor_bc_weight=2.0, actor_bc_target="init")
+    half = dataclasses.replace(cfg0, actor_prior_weight=2.0)
+    l_init, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, init, None, anchor.actor_params)
+    l_half, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, half)
+    assert float(l_init) == pytest.approx(float(l_half), rel=1e-6)
+    # an anchor equal to the actor adds nothing
+    l_self, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, init, None, agent.actor_params)
+    l0, _ = sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, cfg0)
+    assert float(l_self) == pytest.approx(float(l0), rel=1e-6)
+    with pytest.raises(ValueError, match="anchor actor"):
+        sac.actor_loss(agent.actor_params, agent.critic_params, 0.1, obs, key, init, jnp.zeros((4, 7)))
+    with pytest.raises(ValueError, match="actor_bc_target"):
+        sac.SACConfig(actor_bc_target="clone")
+    assert "actor_bc_target" not in sac.SACConfig().to_dict()
+
+
 def test_explore_concentration_scale_keeps_the_mean_and_shrinks_the_spread():
     base = sac.SACConfig(action_size=7, beta_param_scale=300.0)
     agent = sac.create_agent(jax.random.PRNGKey(0), base)
@@ -395,3 +418,14 @@ def test_explore_concentration_scale_keeps_the_mean_and_shrinks_the_spread():
     assert "explore_concentration_scale" not in sac.SACConfig().to_dict()
     with pytest.raises(ValueError, match="explore_concentration_scale"):
         sac.SACConfig(explore_concentration_scale=0.0)
+
+
+def test_pretraining_refuses_the_init_anchor_in_one_line():
+    from srcp_jax import cli
+    from srcp_jax.training.pretrain import PretrainConfig
+
+    with pytest.raises(ValueError, match="actor_bc_target=init: the anchor is an online run's first actor"):
+        cli.apply_pretrain_overrides(sac.SACConfig(), PretrainConfig(),
+                                     ["sac.actor_bc_weight=1", "sac.actor_bc_target=init"])
+    s, _, _ = cli.apply_pretrain_overrides(sac.SACConfig(), PretrainConfig(), ["sac.actor_bc_weight=1"])
+    assert s.actor_bc_target == "replay" and s.actor_bc_weight == 1.0

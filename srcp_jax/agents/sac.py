@@ -62,6 +62,7 @@ from srcp_jax.agents.replay import ReplayBuffer, Transition, replay_sample
 POLICIES = ("beta", "tanh_gaussian")
 BETA_SAMPLERS = ("implicit", "jax")
 ACTOR_HEAD_INITS = ("default", "zeros")
+BC_TARGETS = ("replay", "init")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,6 +109,10 @@ class SACConfig(configs.Config):
     # batch's action: a pull toward the behaviour in the buffer (TD3+BC's anchor), so a fine-tune
     # from a distilled policy stays near it while the critic learns.
     actor_bc_weight: float = 0.0
+    # ... toward "replay" (the batch's action) or "init": the Beta mean of a fixed anchor actor at the
+    # batch's states (the online loop's initial actor, kept for the whole run), which does not move
+    # with the buffer.
+    actor_bc_target: str = "replay"
     # Option beyond the paper: training actions are sampled from Beta(k alpha, k beta) (same mean,
     # variance / ~k; a tanh-Gaussian's scale / sqrt(k)). The SAC losses use the policy itself.
     explore_concentration_scale: float = 1.0
@@ -119,6 +124,8 @@ class SACConfig(configs.Config):
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if self.beta_sampler not in BETA_SAMPLERS:
             raise ValueError(f"beta_sampler must be one of {BETA_SAMPLERS}, got {self.beta_sampler!r}")
+        if self.actor_bc_target not in BC_TARGETS:
+            raise ValueError(f"actor_bc_target must be one of {BC_TARGETS}, got {self.actor_bc_target!r}")
         if self.actor_head_init not in ACTOR_HEAD_INITS:
             raise ValueError(f"actor_head_init must be one of {ACTOR_HEAD_INITS}, got {self.actor_head_init!r}")
         for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
@@ -148,7 +155,7 @@ class SACConfig(configs.Config):
 
 
 OPTION_FIELDS = ("actor_head_init", "actor_delay_updates", "actor_prior_weight", "actor_bc_weight",
-                 "explore_concentration_scale")
+                 "actor_bc_target", "explore_concentration_scale")
 
 
 # Keys of SACConfig dicts written by older versions, dropped on reading: `utd` (updates per env
@@ -336,10 +343,11 @@ def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch:
     return loss, {"q_mean": jnp.mean(q), "target_q_mean": jnp.mean(target)}
 
 
-def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig, action=None):
+def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig, action=None, anchor_params=None):
     """mean_b [alpha * log pi(u|s) - min_i Q_i(s, u)], u ~ pi(.|s) reparameterised; plus
     `actor_prior_weight` * mean_b sum_d (m_d(s) - 0.5)^2 and `actor_bc_weight` * mean_b
-    sum_d (m_d(s) - action_d)^2 (`action`: the batch's, needed then) when those options are on."""
+    sum_d (m_d(s) - t_d)^2 when those options are on: t the batch's `action` (actor_bc_target
+    "replay") or the Beta mean of the actor `anchor_params` at `obs` ("init")."""
     b = obs.shape[0]
     chex.assert_shape(obs, (b, cfg.obs_size))
     dist = apply_policy(cfg, actor_params, obs)
@@ -352,9 +360,16 @@ def actor_loss(actor_params, critic_params, alpha, obs, key, cfg: SACConfig, act
     if cfg.actor_prior_weight > 0:
         loss = loss + cfg.actor_prior_weight * jnp.mean(jnp.sum(jnp.square(m - 0.5), axis=-1))
     if cfg.actor_bc_weight > 0:
-        if action is None:
+        if cfg.actor_bc_target == "init":
+            if anchor_params is None:
+                raise ValueError("actor_bc_target='init' needs the anchor actor's params")
+            a0 = apply_policy(cfg, anchor_params, obs)
+            target = jax.lax.stop_gradient(a0.mean() if cfg.policy == "beta" else a0.mode())
+        elif action is None:
             raise ValueError("actor_bc_weight > 0 needs the batch's action")
-        loss = loss + cfg.actor_bc_weight * jnp.mean(jnp.sum(jnp.square(m - action), axis=-1))
+        else:
+            target = action
+        loss = loss + cfg.actor_bc_weight * jnp.mean(jnp.sum(jnp.square(m - target), axis=-1))
     return loss, {"log_prob": log_prob}
 
 
@@ -371,8 +386,9 @@ def temperature_loss(log_alpha, log_prob, target_entropy):
 
 
 @jax.jit
-def update(agent: SACAgent, batch: Transition):
-    """One SAC update; returns (new agent, metrics dict of scalars)."""
+def update(agent: SACAgent, batch: Transition, anchor_params=None):
+    """One SAC update; returns (new agent, metrics dict of scalars). `anchor_params`: the fixed
+    actor of `actor_bc_target='init'` (None otherwise)."""
     cfg = agent.cfg
     opt = make_optimizer(cfg)
     rng, k_critic, k_actor = jax.random.split(agent.rng, 3)
@@ -385,7 +401,7 @@ def update(agent: SACAgent, batch: Transition):
     critic_params = optax.apply_updates(agent.critic_params, c_updates)
 
     (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        agent.actor_params, critic_params, alpha, batch.obs, k_actor, cfg, batch.action_u
+        agent.actor_params, critic_params, alpha, batch.obs, k_actor, cfg, batch.action_u, anchor_params
     )
     a_updates, actor_opt_state = opt.update(a_grads, agent.actor_opt_state, agent.actor_params)
     actor_params = optax.apply_updates(agent.actor_params, a_updates)
@@ -434,9 +450,9 @@ def update(agent: SACAgent, batch: Transition):
 
 
 @jax.jit
-def update_many(agent: SACAgent, batches: Transition):
+def update_many(agent: SACAgent, batches: Transition, anchor_params=None):
     """`update` over the leading axis of `batches` with `lax.scan`; metrics are stacked per update."""
-    return jax.lax.scan(update, agent, batches)
+    return jax.lax.scan(lambda a, b: update(a, b, anchor_params), agent, batches)
 
 
 @functools.partial(jax.jit, static_argnames=("num_updates", "batch_size", "batch_sharding"))

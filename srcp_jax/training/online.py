@@ -45,6 +45,7 @@ robots `srcp_jax.robots`; their public names are re-exported here.
 from __future__ import annotations
 
 import dataclasses
+import os
 import threading
 import time
 from pathlib import Path
@@ -81,6 +82,7 @@ from srcp_jax.training.online_state import (  # noqa: F401
 )
 
 _CHUNK = 8  # updates per `update_many` call (fixed shape: one compile)
+ANCHOR_FILE = "anchor_actor.npz"  # the fixed actor of sac.actor_bc_target='init'
 
 # A fine-tune that keeps a distilled policy (options beyond the paper, `--override` strings): sharp
 # training actions with the policy's mean, a critic warm-up of 2,000 updates, a target entropy near a
@@ -174,12 +176,35 @@ class OnlineTrainer:
             self.replay = HostReplay(ocfg.replay_capacity, cfg.obs_size, cfg.action_size)
             self.resumed = False
         st = self.state
+        self.anchor_params = self._anchor()
         self._train_step = policy_lib.make_policy_step(st.sac_cfg, st.mdp_cfg, False)
         self._eval_step = policy_lib.make_policy_step(st.sac_cfg, st.mdp_cfg, True)
         self._order = np.random.default_rng([st.ocfg.seed, 7]).permutation(len(lengths))
         self._lock = threading.Lock()
 
     # -- helpers -------------------------------------------------------------------------------------
+    def _anchor(self):
+        """The fixed actor of `actor_bc_target='init'`: the run's initial actor, written to
+        <run_dir>/anchor_actor.npz when the run starts and read back on resume; None otherwise."""
+        cfg = self.state.sac_cfg
+        if not (cfg.actor_bc_weight > 0 and cfg.actor_bc_target == "init"):
+            return None
+        path = self.run_dir / ANCHOR_FILE
+        leaves, tree = jax.tree.flatten(self.state.agent.actor_params)
+        if self.resumed:
+            if not path.is_file():
+                raise FileNotFoundError(f"resume: {path} is missing (actor_bc_target='init' needs the run's anchor actor)")
+            with np.load(path) as z:
+                saved = [z[f"leaf_{i}"] for i in range(len(z.files))]
+            if [x.shape for x in saved] != [np.shape(x) for x in leaves]:
+                raise ValueError(f"resume: {path} does not match the run's actor network")
+            return jax.tree.unflatten(tree, [jnp.asarray(x) for x in saved])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+        os.replace(tmp, path)
+        return self.state.agent.actor_params
+
     def _traj(self, ts, i):
         L = int(ts.lengths[i])
         return np.asarray(ts.q[i, :L]), np.asarray(ts.qd[i, :L])
@@ -194,11 +219,11 @@ class OnlineTrainer:
         while n - done >= _CHUNK:
             batch = self.replay.sample(rng, B * _CHUNK)
             batches = jax.tree.map(lambda x: jnp.asarray(x.reshape((_CHUNK, B) + x.shape[1:])), batch)
-            agent, m = sac.update_many(agent, batches)
+            agent, m = sac.update_many(agent, batches, self.anchor_params)
             device_metrics.append(m)
             done += _CHUNK
         while done < n:
-            agent, m = sac.update(agent, jax.tree.map(jnp.asarray, self.replay.sample(rng, B)))
+            agent, m = sac.update(agent, jax.tree.map(jnp.asarray, self.replay.sample(rng, B)), self.anchor_params)
             device_metrics.append(m)
             done += 1
         out_metrics = [jax.tree.map(lambda x: np.asarray(x).mean() if np.ndim(x) else np.asarray(x), m)
@@ -247,7 +272,7 @@ class OnlineTrainer:
         B = st.ocfg.batch_size
         batch = Transition(obs=jnp.zeros((B, 112)), action_u=jnp.full((B, st.sac_cfg.action_size), 0.5), reward=jnp.zeros(B),
                            next_obs=jnp.zeros((B, 112)), terminal=jnp.zeros(B), truncated=jnp.zeros(B))
-        jax.block_until_ready(sac.update(st.agent, batch)[0].step)  # result discarded
+        jax.block_until_ready(sac.update(st.agent, batch, self.anchor_params)[0].step)  # result discarded
         return time.perf_counter() - t0
 
     # -- main loop -----------------------------------------------------------------------------------
@@ -367,7 +392,7 @@ class _Learner:
             if batch is None:
                 time.sleep(0.001)
                 continue
-            agent, m = sac.update(self.agent, jax.tree.map(jnp.asarray, batch))
+            agent, m = sac.update(self.agent, jax.tree.map(jnp.asarray, batch), self.tr.anchor_params)
             jax.block_until_ready(agent.step)
             with self.tr._lock:
                 self.agent = agent
