@@ -28,7 +28,8 @@ real_robot.Faults field.
 Outputs in --run-dir: metrics.csv (one row per training episode), evals.jsonl, summary.json
 (provenance, configs, final evaluation, time to 2x, real-time factor, latency, alpha),
 episodes/ (every episode's transitions and log), ckpt/ (latest agent; `experiments/evaluate.py
---policy <run-dir>/ckpt` evaluates it on the test set).
+--policy <run-dir>/ckpt` evaluates it on the test set), best/ckpt (the policy of the evaluation with
+the lowest validation Σ so far, the start included; best/best.json and summary.json's best_eval say which).
 """
 
 from __future__ import annotations
@@ -415,6 +416,12 @@ def train_with_progress(args, trainer, ocfg):
     return st, train_wall
 
 
+def _best_eval(run_dir):
+    """<run dir>/best/best.json: the evaluation whose policy <run dir>/best/ckpt holds; None without one."""
+    p = os.path.join(run_dir, online.BEST_DIR, "best.json")
+    return json.load(open(p)) if os.path.isfile(p) else None
+
+
 def write_run_summary(args, st, train_wall):
     """<run dir>/summary.json: counts, times, time to 2x, the learning curve, evals, provenance."""
     rows = read_metrics(args.run_dir)
@@ -435,6 +442,7 @@ def write_run_summary(args, st, train_wall):
         "missed_deadlines": int(sum(int(r.get("missed_deadlines", 0) or 0) for r in rows)),
         "aborts": int(sum(r.get("aborted") == "True" for r in rows)),
         "final_eval": evals[-1] if evals else None,
+        "best_eval": _best_eval(args.run_dir),
         "learning_curve": [{"episode": int(r["episode"]) + 1, "sum_error_1e-2rad": float(r["sum_error_1e-2rad"]),
                             "reward_mean": float(r["reward_mean"]), "vel_error_sum": float(r["vel_error_sum"])}
                            for r in rows],

@@ -217,6 +217,27 @@ def test_the_init_anchor_is_the_first_actor_and_survives_a_resume(tmp_path, shor
 
 
 @pytest.mark.slow
+def test_the_best_validation_policy_is_kept_across_trainers(tmp_path, short_traj):
+    train, ev = tset(short_traj, short_traj), tset(short_traj)
+    oc = online.OnlineConfig(episodes=2, eval_every=1, eval_trajectories=1, seed=3, learning_starts=1)
+    t = online.OnlineTrainer(_robot(), train, ev, tmp_path / "r", sac_cfg=SAC, mdp_cfg=MDP, ocfg=oc)
+    best = lambda: json.loads((tmp_path / "r" / online.BEST_DIR / "best.json").read_text())  # noqa: E731
+    # kept only when strictly lower than everything before, and remembered on disk
+    assert t._keep_if_best({"sum_error_1e-2rad": 2.0}) and best()["sum_error_1e-2rad"] == 2.0
+    assert not t._keep_if_best({"sum_error_1e-2rad": 3.0}) and not t._keep_if_best({"sum_error_1e-2rad": 2.0})
+    assert t._keep_if_best({"sum_error_1e-2rad": 1.5}) and best()["sum_error_1e-2rad"] == 1.5
+    (tmp_path / "r" / online.BEST_DIR / "best.json").unlink()
+    # a run keeps the lowest of its evaluations (the start included) in best/ckpt
+    evals = []
+    st = t.train(progress_fn=lambda kind, e, m: evals.append((e, m["sum_error_1e-2rad"])) if kind == "eval" else None)
+    assert [e for e, _ in evals] == [0, 1, 2] and st.updates > 0
+    e_min, s_min = min(evals, key=lambda x: x[1])
+    assert best()["sum_error_1e-2rad"] == s_min and best()["episode"] == e_min
+    kept = online.load_checkpoint(tmp_path / "r" / online.BEST_DIR)
+    assert kept.episode == e_min
+
+
+@pytest.mark.slow
 def test_realtime_mode_runs_at_20hz_with_concurrent_learner(tmp_path, short_traj):
     train = tset(short_traj, neutral_move(0.05, 0.5))
     oc = online.OnlineConfig(episodes=2, eval_every=0, timing="realtime", learning_starts=LEARNING_STARTS)

@@ -45,6 +45,7 @@ robots `srcp_jax.robots`; their public names are re-exported here.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import threading
 import time
@@ -83,6 +84,7 @@ from srcp_jax.training.online_state import (  # noqa: F401
 
 _CHUNK = 8  # updates per `update_many` call (fixed shape: one compile)
 ANCHOR_FILE = "anchor_actor.npz"  # the fixed actor of sac.actor_bc_target='init'
+BEST_DIR = "best"  # <run_dir>/best/ckpt: the policy with the lowest validation Σ so far; best.json says which
 
 # A fine-tune that keeps a distilled policy (options beyond the paper, `--override` strings): sharp
 # training actions with the policy's mean, a critic warm-up of 2,000 updates, a target entropy near a
@@ -205,6 +207,22 @@ class OnlineTrainer:
         os.replace(tmp, path)
         return self.state.agent.actor_params
 
+    def _keep_if_best(self, ev: dict) -> bool:
+        """Save the acting policy to <run_dir>/best when `ev` (a validation evaluation of it) has a
+        lower Σ than every earlier one of the run (read from best/best.json, so resumes count)."""
+        d = self.run_dir / BEST_DIR
+        prev = json.loads((d / "best.json").read_text()) if (d / "best.json").is_file() else None
+        score = float(ev["sum_error_1e-2rad"])
+        if prev is not None and not score < prev["sum_error_1e-2rad"]:
+            return False
+        ckpt = save_checkpoint(d, self.state, keep=1)
+        rec = {"episode": self.state.episode, "sum_error_1e-2rad": score, "aborts": int(ev.get("aborts", 0)),
+               "n": int(ev.get("n", 0)), "checkpoint": str(ckpt)}
+        tmp = d / "best.json.tmp"
+        tmp.write_text(json.dumps(rec, indent=1))
+        os.replace(tmp, d / "best.json")
+        return True
+
     def _traj(self, ts, i):
         L = int(ts.lengths[i])
         return np.asarray(ts.q[i, :L]), np.asarray(ts.qd[i, :L])
@@ -283,7 +301,9 @@ class OnlineTrainer:
         wall0 = st.wall_s
         ocfg = st.ocfg
         if st.episode == 0 and ocfg.eval_every and progress_fn is not None:
-            progress_fn("eval", 0, self.evaluate())
+            ev = self.evaluate()
+            self._keep_if_best(ev)
+            progress_fn("eval", 0, ev)
         if ocfg.timing == "realtime":
             self.warmup()
         learner = _Learner(self) if ocfg.timing == "realtime" else None
@@ -345,6 +365,7 @@ class OnlineTrainer:
                 if ocfg.eval_every and st.episode % ocfg.eval_every == 0 and progress_fn is not None:
                     ev = self.evaluate()
                     ev["robot_time_s_total"] = st.robot_time_s
+                    self._keep_if_best(ev)
                     progress_fn("eval", st.episode, ev)
                 if st.episode % ocfg.checkpoint_every == 0 or st.episode == ocfg.episodes:
                     save_checkpoint(self.run_dir, st, keep=ocfg.keep_checkpoints)
