@@ -56,10 +56,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from srcp_jax import agent_io
 from srcp_jax import baxter_facts as bf
 from srcp_jax import evaluation
 from srcp_jax import mdp
 from srcp_jax import policy as policy_lib
+from srcp_jax import provenance
 from srcp_jax.agents import sac
 from srcp_jax.agents.replay import HostReplay, Transition
 from srcp_jax.training import checkpoint as ckpt_lib
@@ -192,20 +194,18 @@ class OnlineTrainer:
         if not (cfg.actor_bc_weight > 0 and cfg.actor_bc_target == "init"):
             return None
         path = self.run_dir / ANCHOR_FILE
-        leaves, tree = jax.tree.flatten(self.state.agent.actor_params)
-        if self.resumed:
+        actor = self.state.agent.actor_params
+        if self.resumed:  # stored by leaf path as the checkpoints are, checked against this run's actor
             if not path.is_file():
                 raise FileNotFoundError(f"resume: {path} is missing (actor_bc_target='init' needs the run's anchor actor)")
             with np.load(path) as z:
-                saved = [z[f"leaf_{i}"] for i in range(len(z.files))]
-            if [x.shape for x in saved] != [np.shape(x) for x in leaves]:
-                raise ValueError(f"resume: {path} does not match the run's actor network")
-            return jax.tree.unflatten(tree, [jnp.asarray(x) for x in saved])
+                saved = {k.replace("|", "/"): z[k] for k in z.files}
+            return agent_io._fill(jax.eval_shape(lambda: actor), saved, path, "anchor actor")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+        tmp = provenance.temp_path(path)
+        np.savez(tmp, **{k.replace("/", "|"): v for k, v in agent_io._to_numpy(actor)})
         os.replace(tmp, path)
-        return self.state.agent.actor_params
+        return actor
 
     def _keep_if_best(self, ev: dict) -> bool:
         """Save the acting policy to <run_dir>/best when `ev` (a validation evaluation of it) has a
@@ -216,11 +216,9 @@ class OnlineTrainer:
         if prev is not None and not score < prev["sum_error_1e-2rad"]:
             return False
         ckpt = save_checkpoint(d, self.state, keep=1)
-        rec = {"episode": self.state.episode, "sum_error_1e-2rad": score, "aborts": int(ev.get("aborts", 0)),
-               "n": int(ev.get("n", 0)), "checkpoint": str(ckpt)}
-        tmp = d / "best.json.tmp"
-        tmp.write_text(json.dumps(rec, indent=1))
-        os.replace(tmp, d / "best.json")
+        provenance.write_json(str(d / "best.json"), {
+            "episode": self.state.episode, "sum_error_1e-2rad": score, "aborts": int(ev.get("aborts", 0)),
+            "n": int(ev.get("n", 0)), "checkpoint": str(ckpt)})
         return True
 
     def _traj(self, ts, i):
