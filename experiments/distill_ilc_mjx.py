@@ -26,20 +26,36 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
 
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
 wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>, and
-refuses an <out> that already holds a distillation.
+refuses an <out> that already holds a distillation unless --resume is given.
+
+Resumable runs (commands of bounded length, e.g. 10 minutes each):
+
+    python experiments/distill_ilc_mjx.py ... --resumable --time-limit-s 450 --out runs/d   # call 1
+    python experiments/distill_ilc_mjx.py ... --resume --time-limit-s 450 --out runs/d      # call 2, 3, ...
+
+--resumable also writes the teacher's data and every round's (its states, labels and clone) to
+<out>/resume/ (each file whole or absent; about 0.45 GB per million transitions, written beside the
+next round). --resume, with the same settings (--dagger-rounds and --time-limit-s may differ), reads
+them back, continues after the last round whose file is complete (a later round's is redone) and fits
+a new final clone. The wall-clock goes on from the first call's (each call's own is in "calls"), so a
+curve spans the calls; the time between calls is not counted.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from srcp_jax import agent_io
 from srcp_jax import cli
 from srcp_jax import distill
 from srcp_jax import distill_env as de
@@ -71,7 +87,11 @@ def build_parser():
     ap.add_argument("--validation-n", type=positive_int, default=100, help="MJX validation episodes (nominal model)")
     ap.add_argument("--seed", type=int, default=0, help="physics draws and encoder noise")
     ap.add_argument("--time-limit-s", type=positive_float, default=None,
-                    help="no DAgger round starts after this many seconds (the final fit always runs; default: none)")
+                    help="no DAgger round starts after this many seconds of this call (the final fit always runs; default: none)")
+    ap.add_argument("--resumable", action="store_true",
+                    help="write the teacher's and every round's data to <out>/resume/ so that --resume can continue")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the resumable run in <out> (same settings) up to --dagger-rounds, then a new final clone")
     ap.add_argument("--physics-step", default="auto", help="mjx: auto | lean | tree | mjx")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="sac.*, mdp.*, bc.* (BCConfig), ilc.* (ILCConfig), env.* (RandomizationConfig) fields")
@@ -115,44 +135,136 @@ def validate(eval_env, params, sac_cfg, n, seed):
     return float(100 * np.mean(res["sum_err"])), float(np.mean(res["aborted"]))
 
 
+# config keys a resumed call may change: how many rounds, and its command line
+_CALL_KEYS = ("argv", "dagger_rounds")
+
+
+def _settings(config: dict) -> dict:
+    """What the run's data depend on, JSON-normalised (a --resume must match it)."""
+    return json.loads(json.dumps({k: v for k, v in config.items() if k not in _CALL_KEYS}, sort_keys=True, default=str))
+
+
+def _write_npz(path, **arrays):
+    """`arrays` written to `path` whole or not at all (temporary name, then os.replace)."""
+    tmp = provenance.temp_path(path)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _round_path(res_dir, r):
+    return os.path.join(res_dir, f"round_{r:04d}.npz")
+
+
+def read_resume(out, settings, template):
+    """The state a --resume continues from: distill.json's curve, best and wall-clock, the teacher's
+    arrays, and the (states, labels) of every round up to the last whose file is complete, with that
+    round's clone. ValueError when <out> holds no resumable run or one of other settings."""
+    res_dir = os.path.join(out, "resume")
+    djson, tpath = os.path.join(out, "distill.json"), os.path.join(res_dir, "teacher.npz")
+    if not (os.path.exists(djson) and os.path.exists(tpath) and os.path.exists(os.path.join(res_dir, "settings.json"))):
+        raise ValueError(f"--resume: {out} holds no resumable run (distill.json and resume/teacher.npz "
+                         f"from a --resumable run)")
+    with open(os.path.join(res_dir, "settings.json")) as fh:
+        saved = json.load(fh)
+    if saved != settings:
+        keys = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
+        raise ValueError(f"--resume: {out} was run with other settings (differing: {', '.join(keys)}); "
+                         f"use the same options or another --out")
+    with open(djson) as fh:
+        rep = json.load(fh)
+    z = np.load(tpath)
+    teacher = {k: z[k] for k in ("tapes", "obs", "u", "sums", "aborted")}
+    rounds, params = [], None
+    for r in range(len(rep["rounds"])):
+        if not os.path.exists(_round_path(res_dir, r)):
+            break
+        zr = np.load(_round_path(res_dir, r))
+        rounds.append((zr["obs"], zr["u"]))
+        params = {k[len("clone|"):].replace("|", "/"): zr[k] for k in zr.files if k.startswith("clone|")}
+    if params is not None:
+        params = agent_io._fill(template, params, Path(_round_path(res_dir, len(rounds) - 1)), "the round's clone")
+    return {"report": rep, "teacher": teacher, "rounds": rounds, "params": params}
+
+
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
     cfgs, applied, spec = configs(ap, args)
-    if os.path.exists(os.path.join(args.out, "distill.json")):
-        ap.error(f"--out {args.out} already holds a distillation (distill.json); use another --out")
+    if os.path.exists(os.path.join(args.out, "distill.json")) and not args.resume:
+        ap.error(f"--out {args.out} already holds a distillation (distill.json); use another --out, "
+                 f"or --resume for a --resumable run")
     if args.episodes % args.batch:
         ap.error(f"--episodes {args.episodes} must be a multiple of --batch {args.batch} (one compiled batch size)")
     sac_cfg, bc_cfg, mdp_cfg, ilc_cfg = cfgs["sac"], cfgs["bc"], cfgs["mdp"], cfgs["ilc"]
-    t_start = time.time()
+    config = {"argv": sys.argv[1:] if argv is None else list(argv), "env": spec.resolved().to_dict(),
+              "sac": sac_cfg.to_dict(), "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": ilc_cfg.to_dict(),
+              "overrides": dict(applied), "episodes": args.episodes, "batch": args.batch,
+              "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps, "final_init": args.final_init,
+              "validation_n": args.validation_n, "seed": args.seed}
+    settings = _settings(config)
+    agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
+    res_dir = os.path.join(args.out, "resume")
+    try:
+        prev = read_resume(args.out, settings, agent.actor_params) if args.resume else None
+    except (ValueError, OSError, KeyError, agent_io.CheckpointError) as e:
+        ap.error(one_line(e))
+    if prev is not None and len(prev["rounds"]) >= args.dagger_rounds and prev["report"].get("final"):
+        ap.error(f"--resume: {args.out} already has {len(prev['rounds'])} DAgger rounds and a final clone; "
+                 f"ask for more --dagger-rounds")
+    resumable = args.resumable or args.resume
+    # the clock goes on from the earlier calls' last record; each call's own time is kept in `calls`
+    calls = list(prev["report"].get("calls", [])) if prev else []
+    t_start = time.time() - (prev["report"]["wall_s"] if prev else 0.0)
+    t_call = time.time()
+    calls.append({"start_round": len(prev["rounds"]) if prev else 0, "wall_s_at_start": time.time() - t_start,
+                  "call_wall_s": 0.0})
     env, eval_env = registry.make(spec)
     os.makedirs(args.out, exist_ok=True)
+    writer = concurrent.futures.ThreadPoolExecutor(max_workers=1)  # resume files, written beside the next round
+    pending = []
     ep_idx = np.arange(args.episodes)
     trajs = ep_idx % env.num_traj
     keys = episode_keys(args.seed, ep_idx)
     batches = de.length_batches(np.asarray(env.bank_len)[trajs], args.batch)
     clock = lambda: time.time() - t_start  # noqa: E731
 
-    # 1. the teacher
-    tapes = np.zeros((args.episodes, env.bank_q.shape[1] - 1, env.action_size), np.float32)
-    obs_t, u_t, sums, aborted = [], [], [], []
-    for b, sel in enumerate(batches):
-        u, res, s = de.ilc_tapes(env, keys[sel], trajs[sel], ilc_cfg, noise_seed=args.seed)
-        tapes[sel] = np.asarray(u)
-        o, uu = de.masked_pairs(res, u)
-        obs_t.append(o)
-        u_t.append(uu)
-        sums.append(s)
-        aborted.append(np.asarray(res["aborted"]))
-        print(f"teacher batch {b + 1}/{len(batches)}: {len(sel)} episodes, Σ {100 * s[0].mean():.2f} -> "
-              f"{100 * s[-1].mean():.2f} ({clock():.0f} s)", flush=True)
-    sums, aborted = np.concatenate(sums, axis=1), np.concatenate(aborted)
-    teacher_s = clock()
-    teacher_o, teacher_u = np.concatenate(obs_t), np.concatenate(u_t)
-    base_val, base_abort = validate(eval_env, None, sac_cfg, args.validation_n, args.seed)
-    print(f"teacher: {args.episodes} episodes, Σ {100 * sums[0].mean():.2f} -> {100 * sums[-1].mean():.2f} "
-          f"(scored executions aborted: {int(aborted.sum())}); {len(teacher_o)} transitions; validation baseline "
-          f"Σ {base_val:.2f} ({clock():.0f} s)", flush=True)
+    # 1. the teacher (read back on --resume)
+    if prev is not None:
+        t = prev["teacher"]
+        tapes, teacher_o, teacher_u, sums, aborted = t["tapes"], t["obs"], t["u"], t["sums"], t["aborted"]
+        teacher_s = prev["report"]["teacher"]["wall_s"]
+        base_val = prev["report"]["validation_baseline"]["sum_error"]
+        base_abort = prev["report"]["validation_baseline"]["abort_frac"]
+        print(f"resumed {args.out}: teacher of {len(teacher_o)} transitions, {len(prev['rounds'])} DAgger rounds "
+              f"({clock():.0f} s)", flush=True)
+    else:
+        tapes = np.zeros((args.episodes, env.bank_q.shape[1] - 1, env.action_size), np.float32)
+        obs_t, u_t, sums, aborted = [], [], [], []
+        for b, sel in enumerate(batches):
+            u, res, s = de.ilc_tapes(env, keys[sel], trajs[sel], ilc_cfg, noise_seed=args.seed)
+            tapes[sel] = np.asarray(u)
+            o, uu = de.masked_pairs(res, u)
+            obs_t.append(o)
+            u_t.append(uu)
+            sums.append(s)
+            aborted.append(np.asarray(res["aborted"]))
+            print(f"teacher batch {b + 1}/{len(batches)}: {len(sel)} episodes, Σ {100 * s[0].mean():.2f} -> "
+                  f"{100 * s[-1].mean():.2f} ({clock():.0f} s)", flush=True)
+        sums, aborted = np.concatenate(sums, axis=1), np.concatenate(aborted)
+        teacher_s = clock()
+        teacher_o, teacher_u = np.concatenate(obs_t), np.concatenate(u_t)
+        base_val, base_abort = validate(eval_env, None, sac_cfg, args.validation_n, args.seed)
+        print(f"teacher: {args.episodes} episodes, Σ {100 * sums[0].mean():.2f} -> {100 * sums[-1].mean():.2f} "
+              f"(scored executions aborted: {int(aborted.sum())}); {len(teacher_o)} transitions; validation baseline "
+              f"Σ {base_val:.2f} ({clock():.0f} s)", flush=True)
+        if resumable:
+            os.makedirs(res_dir, exist_ok=True)
+            for f in os.listdir(res_dir):  # rounds of an earlier run in this folder are not this one's
+                if f.startswith("round_"):
+                    os.remove(os.path.join(res_dir, f))
+            provenance.write_json(os.path.join(res_dir, "settings.json"), settings)
+            pending.append(writer.submit(_write_npz, os.path.join(res_dir, "teacher.npz"), tapes=tapes,
+                                         obs=teacher_o, u=teacher_u, sums=sums, aborted=aborted))
 
     # everything so far, on the device, in buffers whose capacity doubles (BC compiles once per capacity)
     dev = {"o": jnp.asarray(teacher_o), "u": jnp.asarray(teacher_u), "n": len(teacher_o)}
@@ -173,15 +285,15 @@ def main(argv=None):
                                      bc_cfg=dataclasses.replace(bc_cfg, steps=steps, seed=seed))
         return p, np.asarray(losses), dev["n"], time.time() - t0
 
-    agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
-    params, curve = agent.actor_params, []
-    config = {"argv": sys.argv[1:] if argv is None else list(argv), "env": spec.resolved().to_dict(),
-              "sac": sac_cfg.to_dict(), "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": ilc_cfg.to_dict(),
-              "overrides": dict(applied), "episodes": args.episodes, "batch": args.batch,
-              "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps, "final_init": args.final_init,
-              "validation_n": args.validation_n, "seed": args.seed}
-
-    best = {}  # the lowest-validation clone so far: stage, round, score, wall-clock, checkpoint
+    params, curve, best = agent.actor_params, [], {}  # best: the lowest-validation clone so far
+    if prev is not None:
+        if prev["rounds"]:
+            o_all = np.concatenate([o for o, _ in prev["rounds"]])
+            append(o_all, np.concatenate([u for _, u in prev["rounds"]]))
+            del o_all
+            params = prev["params"]
+        curve = list(prev["report"]["rounds"][:len(prev["rounds"])])
+        best = dict(prev["report"].get("best") or {})
 
     def save(params, stage, final=None, score=None):
         """The clone as an online checkpoint and distill.json so far (after every round, so that an
@@ -197,6 +309,7 @@ def main(argv=None):
             best_ckpt = ost.save_checkpoint(os.path.join(args.out, "best"), st, keep=1)
             best.update(stage=stage, round=len(curve) - 1 if final is None else None, validation_sum_error=score,
                         improvement_x=base_val / score, wall_s=(final or curve[-1])["wall_s"], checkpoint=str(best_ckpt))
+        calls[-1]["call_wall_s"] = time.time() - t_call
         out = {"method": "policy distilled from ILC in the MJX env (teacher on training episodes, DAgger; "
                          "no real data)",
                "checkpoint": str(ckpt), "stage": stage, "complete": final is not None,
@@ -205,13 +318,13 @@ def main(argv=None):
                            "transitions": int(len(teacher_o)), "aborted": int(aborted.sum()), "wall_s": teacher_s},
                "validation_baseline": {"sum_error": base_val, "abort_frac": base_abort},
                "rounds": curve, "dagger_rounds_done": len(curve), "final": final, "best": dict(best) or None,
-               "wall_s": clock(),
+               "wall_s": clock(), "calls": calls, "resumable": resumable,
                **provenance.provenance(config, [args.seed, bc_cfg.seed])}
         provenance.write_json(os.path.join(args.out, "distill.json"), out)
         return ckpt
 
-    for r in range(args.dagger_rounds):
-        if args.time_limit_s is not None and clock() > args.time_limit_s:
+    for r in range(len(curve), args.dagger_rounds):
+        if args.time_limit_s is not None and time.time() - t_call > args.time_limit_s:
             print(f"time limit: {r} of {args.dagger_rounds} DAgger rounds done", flush=True)
             break
         params, losses, n_fit, bc_s = fit(params, args.round_bc_steps, bc_cfg.seed + r)
@@ -230,6 +343,9 @@ def main(argv=None):
                "wall_s": t_clone}
         curve.append(row)
         save(params, f"round {r} clone", score=v)
+        if resumable:
+            clone = {"clone|" + k.replace("/", "|"): a for k, a in agent_io._to_numpy(params)}
+            pending.append(writer.submit(_write_npz, _round_path(res_dir, r), obs=o_r, u=u_r, **clone))
         print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
               f"aborts {va:.2f}); +{len(o_r)} states ({clock():.0f} s)", flush=True)
 
@@ -242,6 +358,9 @@ def main(argv=None):
     print(f"final clone: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "
           f"({base_val / v:.2f}x, aborts {va:.2f}) ({clock():.0f} s)", flush=True)
 
+    for f in pending:  # the resume files are complete before the run says it is
+        f.result()
+    writer.shutdown()
     ckpt = save(params, "final clone", final, score=v)
     print(f"wrote {ckpt} and {os.path.join(args.out, 'distill.json')}; the best clone on validation: "
           f"{best['stage']}, {best['improvement_x']:.2f}x at {best['wall_s']:.0f} s ({best['checkpoint']})")

@@ -6,6 +6,10 @@
 # TL: no DAgger round starts after TL seconds (the final fit still runs); KILL_S (560) stops a process,
 # whose latest round's clone and distill.json are then packed. NO_WHEELS=1 skips installing
 # .whl/ (a machine that has MuJoCo); ENVKIND=toy tests the script on a CPU.
+# Resumable 10-minute calls: RESUMABLE=1 keeps each variant's run in $WORK (default runs/gpu_distill,
+# inside the working tree, so it stays on a machine between calls) with its resume data; a later call
+# with RESUME=1 and the same settings continues it (ROUNDS is then the total). The packed .tar.gz
+# leave the resume data out.
 set -uo pipefail
 [ -n "${NO_WHEELS:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl && export PYTHONPATH="$HOME/site:$PWD" || exit 1
 export PYTHONUNBUFFERED=1
@@ -27,18 +31,22 @@ V[resid_256_nopayload]="$RESID --override env.payload_kg=0,0"
 NAMES=("$@"); [ ${#NAMES[@]} -eq 0 ] && NAMES=(payload nopayload)
 FRAC=$(python3 -c "print(min(0.9, 0.92 / ${#NAMES[@]}))")
 command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-W=/tmp/distill_work; rm -rf "$W"; mkdir -p "$W"
+W=${WORK:-/tmp/distill_work}; RES_ARGS=()
+if [ -n "${RESUME:-}" ]; then RES_ARGS=(--resume); W=${WORK:-runs/gpu_distill}
+elif [ -n "${RESUMABLE:-}" ]; then RES_ARGS=(--resumable); W=${WORK:-runs/gpu_distill}; rm -rf "$W"
+else rm -rf "$W"; fi
+mkdir -p "$W"
 for n in "${NAMES[@]}"; do
   [ -v "V[$n]" ] || { echo "unknown variant $n (known: ${!V[*]})"; exit 2; }
   [ "${ENVKIND:-mjx}" = toy ] && V[$n]=""
   XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout "${KILL_S:-560}" python3 experiments/distill_ilc_mjx.py --env "${ENVKIND:-mjx}" \
     --episodes "$EPISODES" --batch "$BATCH" --dagger-rounds "$ROUNDS" --round-bc-steps "$ROUND_STEPS" \
-    --override bc.batch_size=1024 --override bc.steps="$FINAL_STEPS" --time-limit-s "$TL" ${V[$n]} --out "$W/$n" > "$W/$n.log" 2>&1 &
+    --override bc.batch_size=1024 --override bc.steps="$FINAL_STEPS" --time-limit-s "$TL" ${V[$n]} "${RES_ARGS[@]}" --out "$W/$n" >> "$W/$n.log" 2>&1 &
 done
 wait
 for n in "${NAMES[@]}"; do
   cp "$W/$n.log" "$W/$n/log.txt" 2>/dev/null
-  tar -C "$W/$n" -czf "$OUT/$n.tar.gz" .
+  tar -C "$W/$n" --exclude=./resume -czf "$OUT/$n.tar.gz" .
   grep -v "Failed to import" "$W/$n.log" | tail -4
 done
 python3 - "$W" "$OUT/distill_gpu.json" "${NAMES[@]}" <<'EOF'

@@ -118,3 +118,55 @@ def test_cli_refuses_bad_settings_in_one_line_and_writes_nothing(tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert msg in err and "\n" not in err
     assert not os.path.exists(out)
+
+
+TOY = ["--env", "toy", "--train-n", "16", "--episodes", "16", "--batch", "8", "--round-bc-steps", "300",
+       "--validation-n", "8", "--override", "bc.steps=600"]
+
+
+@pytest.mark.slow
+def test_a_run_resumed_after_one_round_repeats_the_uninterrupted_run(tmp_path):
+    # three rounds in one call, and one round then a --resume to three: the same data and seeds, so
+    # the same validation curve, final score and final clone; the second call's rounds are 1 and 2
+    _main([*TOY, "--dagger-rounds", "3", "--out", str(tmp_path / "one")])
+    _main([*TOY, "--dagger-rounds", "1", "--resumable", "--out", str(tmp_path / "two")])
+    _main([*TOY, "--dagger-rounds", "3", "--resume", "--out", str(tmp_path / "two")])
+    one, two = (json.loads((tmp_path / n / "distill.json").read_text()) for n in ("one", "two"))
+    assert [r["validation_sum_error"] for r in two["rounds"]] == [r["validation_sum_error"] for r in one["rounds"]]
+    assert two["final"]["validation_sum_error"] == one["final"]["validation_sum_error"]
+    assert [c["start_round"] for c in two["calls"]] == [0, 1]
+    assert two["wall_s"] >= two["calls"][1]["wall_s_at_start"] + two["calls"][1]["call_wall_s"] - 1e-6
+    assert sorted(os.listdir(tmp_path / "two" / "resume")) == ["round_0000.npz", "round_0001.npz", "round_0002.npz",
+                                                               "settings.json", "teacher.npz"]
+    from srcp_jax import policy
+
+    a, b = (policy.ReferenceCorrector.load(str(tmp_path / n / "ckpt")) for n in ("one", "two"))
+    for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_resume_refuses_an_out_without_resume_data_in_one_line(tmp_path, capsys):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "distill.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        _main([*TOY, "--resume", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert "holds no resumable run" in err and "\n" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["distill.json"]
+
+
+def test_resume_refuses_other_settings_naming_them_in_one_line(tmp_path, capsys):
+    from experiments import distill_ilc_mjx
+
+    out = tmp_path / "d"
+    (out / "resume").mkdir(parents=True)
+    (out / "distill.json").write_text("{}")
+    (out / "resume" / "teacher.npz").write_bytes(b"")
+    settings = distill_ilc_mjx._settings({"seed": 0, "episodes": 16, "argv": ["x"], "dagger_rounds": 1})
+    assert settings == {"seed": 0, "episodes": 16}  # the round count and the command line may change
+    (out / "resume" / "settings.json").write_text(json.dumps({**settings, "episodes": 32}))
+    with pytest.raises(SystemExit):
+        _main([*TOY, "--resume", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert "other settings" in err and "batch" in err and "episodes" in err and "\n" not in err
