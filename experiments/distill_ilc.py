@@ -21,6 +21,12 @@ checkpoint for experiments/evaluate.py --policy and experiments/online.py --init
    <out>/ckpt (episode 0, a fresh critic), and its mode is checked on --validation-n validation
    trajectories at 0 kg against the vendor baseline.
 
+4. --pool DIR (repeatable) adds other distillations' data to every fit: the teacher episodes of
+   DIR/teacher.npz that this run lacks and all of DIR/dagger.npz's rounds. They must come from the
+   same robot, ILC and MDP settings, and from fitted trajectories of this run (none of its held-out
+   ones); --dagger-rounds 0 then fits one clone on the pooled data. `pool` in distill.json says what
+   each added.
+
 <out>/distill.json: the teacher's Σ errors (its execution 0 and the scored one), the per-round
 curve, the BC losses, the validation check, provenance.
 
@@ -73,6 +79,8 @@ def build_parser():
                     help="validation trajectories scored after each round's fit (0: skip)")
     ap.add_argument("--validation-n", type=non_negative_int, default=20, help="final validation check (0: skip)")
     ap.add_argument("--save-every", type=positive_int, default=5, help="teacher data written every N trajectories")
+    ap.add_argument("--pool", action="append", default=[], metavar="DIR",
+                    help="another distillation's folder whose teacher and DAgger data join every fit (repeatable)")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="sac.*, mdp.*, bc.* (BCConfig), ilc.* (ILCConfig) fields")
     ap.add_argument("--out", required=True, help="output directory")
@@ -187,6 +195,46 @@ def save_rounds(path, rounds, settings):
            {"settings": settings, "round_sizes": [len(o) for o, _ in rounds]})
 
 
+def load_pool(dirs, settings, have, fit_trajs):
+    """(obs segments, u segments, report) of the pooled folders: each one's teacher episodes not in
+    `have` ((traj, payload) pairs) and every DAgger round. SystemExit (one line, nothing written)
+    for a folder without data, of other teacher settings, or with data of a trajectory outside
+    `fit_trajs` (held out here, or beyond --train-n)."""
+    obs, u, report = [], [], []
+    have = set(have)
+    for d in dirs:
+        tpath, dpath = os.path.join(d, "teacher.npz"), os.path.join(d, "dagger.npz")
+        if not os.path.exists(tpath):
+            raise SystemExit(f"error: --pool {d}: no teacher.npz there")
+        got = load_teacher(tpath, settings)
+        rounds = []
+        if os.path.exists(dpath):
+            z = np.load(dpath, allow_pickle=False)
+            meta = json.loads(str(z["meta"]))
+            other = {k: meta["settings"].get(k) for k in settings}
+            if other != settings:
+                raise SystemExit(f"error: --pool {dpath} holds DAgger rounds of other teacher settings; use another folder")
+            outside = sorted({t for t, _ in meta["settings"]["episodes"]} - set(fit_trajs))
+            if outside:
+                raise SystemExit(f"error: --pool {d}: its DAgger rounds ran on trajectory {outside[0]}, which this "
+                                 f"run holds out or does not teach (fitted: 0..{max(fit_trajs)})")
+            rounds = list(zip(*_segments(z, meta["round_sizes"])))
+        added = 0
+        for e, o, uu in zip(got["episodes"], got["obs"], got["u"]):
+            key = (e["traj"], e["payload_kg"])
+            if key in have or e["traj"] not in fit_trajs:
+                continue
+            have.add(key)
+            obs.append(o)
+            u.append(uu)
+            added += 1
+        obs += [o for o, _ in rounds]
+        u += [uu for _, uu in rounds]
+        report.append({"dir": d, "teacher_episodes_added": added, "dagger_rounds": len(rounds),
+                       "dagger_transitions": int(sum(len(o) for o, _ in rounds))})
+    return obs, u, report
+
+
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -206,6 +254,13 @@ def main(argv=None):
     hold_idx = [k for k in sel if data["episodes"][k]["traj"] >= args.train_n - args.holdout]
     cat = lambda key, idx: np.concatenate([data[key][k] for k in idx])  # noqa: E731
     obs_fit, u_fit = cat("obs", fit_idx), cat("u", fit_idx)
+    n_teacher = int(obs_fit.shape[0])
+    pool_o, pool_u, pool_report = load_pool(
+        args.pool, settings, [(data["episodes"][k]["traj"], data["episodes"][k]["payload_kg"]) for k in sel],
+        set(range(args.train_n - args.holdout)))
+    if pool_o:
+        obs_fit, u_fit = np.concatenate([obs_fit, *pool_o]), np.concatenate([u_fit, *pool_u])
+    del pool_o, pool_u
 
     def fit(rounds):
         o = jnp.asarray(np.concatenate([obs_fit, *[r[0] for r in rounds]]))
@@ -219,6 +274,9 @@ def main(argv=None):
     # teacher episodes and labels the states it visits with that episode's tape.
     dsettings = {**settings, "bc": bc_cfg.to_dict(), "sac": sac_cfg.to_dict(), "dagger_n": args.dagger_n,
                  "episodes": [[data["episodes"][k]["traj"], data["episodes"][k]["payload_kg"]] for k in fit_idx]}
+    if pool_report:  # the rounds' clones depend on the pooled data too
+        dsettings["pool"] = [{k: r[k] for k in ("dir", "teacher_episodes_added", "dagger_transitions")}
+                             for r in pool_report]
     dpath = os.path.join(args.out, "dagger.npz")
     rounds = load_rounds(dpath, dsettings)
     curve = []
@@ -246,7 +304,8 @@ def main(argv=None):
             if args.round_validation_n else "") + f"; +{len(rounds[-1][0])} states", flush=True)
 
     agent, params, losses, n_fit, bc_s = fit(rounds)
-    report = {"fit_transitions": n_fit, "teacher_transitions": int(obs_fit.shape[0]), "dagger_rounds": len(rounds),
+    report = {"fit_transitions": n_fit, "teacher_transitions": n_teacher, "dagger_rounds": len(rounds),
+              "pool": pool_report,
               "loss_first_100": float(losses[:100].mean()), "loss_last_100": float(losses[-100:].mean()),
               "wall_s": bc_s, "rounds": curve,
               "fit_mode_error_u": np.asarray(distill.mode_error(params, sac_cfg, jnp.asarray(obs_fit),
@@ -285,7 +344,7 @@ def main(argv=None):
               "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": cfgs["ilc"].to_dict(),
               "overrides": {k: v for k, v in applied.items()}, "train_n": args.train_n, "holdout": args.holdout,
               "hidden_seed": args.hidden_seed, "payloads": list(args.payload), "dagger_rounds": args.dagger_rounds,
-              "dagger_n": args.dagger_n}
+              "dagger_n": args.dagger_n, "pool": list(args.pool)}
     out = {"method": "policy distilled from ILC (teacher on training trajectories, DAgger)", "checkpoint": str(ckpt),
            "teacher": {"episodes": len(ep), "baseline_sum_mean": float(teach[:, 0].mean()),
                        "ilc_sum_mean": float(teach[:, 1].mean()),

@@ -131,3 +131,40 @@ def test_student_states_records_one_state_per_sent_step():
     dq = states[:, mdp.OBS_SLICES["dp_o_t"]][:, :7]
     np.testing.assert_allclose(dq[1:], np.broadcast_to(SAG / (MDP.err_scale_mult * np.asarray(MDP.err_q_scale)), (T - 2, 7)).clip(-1, 1),
                                rtol=1e-4)
+
+
+def _fake_run(mod, d, episodes, dagger_trajs, settings, rows=2):
+    """A distillation folder with `episodes` ((traj, payload) teacher episodes of `rows` states each,
+    state value = traj) and one DAgger round of `rows` states per trajectory in `dagger_trajs`."""
+    os.makedirs(d, exist_ok=True)
+    data = {"episodes": [{"traj": t, "payload_kg": kg, "n_steps": rows} for t, kg in episodes],
+            "obs": [np.full((rows, 112), t, np.float32) for t, _ in episodes],
+            "u": [np.full((rows, 7), 0.5, np.float32) for _ in episodes]}
+    mod["save_teacher"](os.path.join(d, "teacher.npz"), data, settings)
+    rnd = (np.full((rows * len(dagger_trajs), 112), -1, np.float32), np.full((rows * len(dagger_trajs), 7), 0.5, np.float32))
+    mod["save_rounds"](os.path.join(d, "dagger.npz"), [rnd],
+                       {**settings, "episodes": [[t, 0.0] for t in dagger_trajs]})
+
+
+def test_pool_adds_the_missing_teacher_episodes_and_all_dagger_rounds(tmp_path):
+    mod = runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))
+    s = {"hidden_seed": 0}
+    # the pooled run taught trajectories 0 and 1 at 0 kg and 1 at 0.9 kg; this run already has (0, 0 kg)
+    _fake_run(mod, tmp_path / "a", [(0, 0.0), (1, 0.0), (1, 0.9)], [0, 1], s)
+    obs, u, rep = mod["load_pool"]([str(tmp_path / "a")], s, [(0, 0.0)], {0, 1, 2})
+    # 2 teacher episodes of 2 states (values 1 and 1) and one round of 4 DAgger states (value -1)
+    assert [o[:, 0].tolist() for o in obs] == [[1, 1], [1, 1], [-1, -1, -1, -1]]
+    assert rep == [{"dir": str(tmp_path / "a"), "teacher_episodes_added": 2, "dagger_rounds": 1, "dagger_transitions": 4}]
+
+
+def test_pool_refuses_other_settings_and_held_out_trajectories_in_one_line(tmp_path):
+    mod = runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))
+    _fake_run(mod, tmp_path / "a", [(0, 0.0)], [0, 5], {"hidden_seed": 0})
+    before = open(tmp_path / "a" / "teacher.npz", "rb").read()
+    with pytest.raises(SystemExit, match="other settings"):
+        mod["load_pool"]([str(tmp_path / "a")], {"hidden_seed": 1}, [], {0, 1, 2})
+    with pytest.raises(SystemExit, match="trajectory 5, which this run holds out"):
+        mod["load_pool"]([str(tmp_path / "a")], {"hidden_seed": 0}, [], {0, 1, 2})
+    with pytest.raises(SystemExit, match="no teacher.npz"):
+        mod["load_pool"]([str(tmp_path / "missing")], {"hidden_seed": 0}, [], {0})
+    assert open(tmp_path / "a" / "teacher.npz", "rb").read() == before
