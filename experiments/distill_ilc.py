@@ -122,7 +122,8 @@ def _read(path, settings, what):
 def _segments(z, sizes):
     """The (obs, u) arrays of `_write`'s file cut back into consecutive segments of `sizes` rows."""
     cut = np.cumsum([0] + list(sizes))
-    return ([z["obs"][a:b] for a, b in zip(cut[:-1], cut[1:])], [z["u"][a:b] for a, b in zip(cut[:-1], cut[1:])])
+    obs, u = z["obs"], z["u"]  # read once: each z[...] reads the whole array again, and a slice keeps it alive
+    return [obs[a:b] for a, b in zip(cut[:-1], cut[1:])], [u[a:b] for a, b in zip(cut[:-1], cut[1:])]
 
 
 def _write(path, obs, u, meta):

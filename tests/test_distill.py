@@ -168,3 +168,19 @@ def test_pool_refuses_other_settings_and_held_out_trajectories_in_one_line(tmp_p
     with pytest.raises(SystemExit, match="no teacher.npz"):
         mod["load_pool"]([str(tmp_path / "missing")], {"hidden_seed": 0}, [], {0})
     assert open(tmp_path / "a" / "teacher.npz", "rb").read() == before
+
+
+def test_segments_read_each_array_of_the_file_once():
+    # an npz file reads the whole array again on every z[key]; 3 segments must cost 2 reads, not 6
+    mod = runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))
+    reads = []
+
+    class Counting(dict):
+        def __getitem__(self, k):
+            reads.append(k)
+            return dict.__getitem__(self, k)
+
+    z = Counting(obs=np.arange(6.0)[:, None], u=np.arange(6.0)[:, None])
+    obs, u = mod["_segments"](z, [1, 2, 3])
+    assert [o[:, 0].tolist() for o in obs] == [[0.0], [1.0, 2.0], [3.0, 4.0, 5.0]]
+    assert sorted(reads) == ["obs", "u"]
