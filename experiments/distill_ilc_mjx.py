@@ -37,8 +37,9 @@ Resumable runs (commands of bounded length, e.g. 10 minutes each):
 <out>/resume/ (each file whole or absent; about 0.45 GB per million transitions, written beside the
 next round). --resume, with the same settings (--dagger-rounds and --time-limit-s may differ), reads
 them back, continues after the last round whose file is complete (a later round's is redone) and fits
-a new final clone. The wall-clock goes on from the first call's (each call's own is in "calls"), so a
-curve spans the calls; the time between calls is not counted.
+a new final clone. The wall-clock goes on from the earlier calls' last record in distill.json (each
+call's own is in "calls"), so a curve spans the calls; the time between calls, and a killed call's
+time after its last record, are not counted (the commands' own wall times bound the total).
 """
 
 from __future__ import annotations
