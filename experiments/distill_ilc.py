@@ -106,7 +106,7 @@ def _settings(args, cfgs) -> dict:
     return {"hidden_seed": args.hidden_seed, "ilc": cfgs["ilc"].to_dict(), "mdp_config_hash": cfgs["mdp"].config_hash()}
 
 
-def _read(path, settings, what):
+def _read(path, settings, what, fix="use another --out"):
     """(meta, npz) of a data file written by `_write`, or None if there is none; SystemExit if its
     settings differ (the file is left as it is)."""
     if not os.path.exists(path):
@@ -115,7 +115,7 @@ def _read(path, settings, what):
     meta = json.loads(str(z["meta"]))
     if meta["settings"] != settings:
         keys = sorted(k for k in set(meta["settings"]) | set(settings) if meta["settings"].get(k) != settings.get(k))
-        raise SystemExit(f"error: {path} holds {what} of other settings (differing: {', '.join(keys)}); use another --out")
+        raise SystemExit(f"error: {path} holds {what} of other settings (differing: {', '.join(keys)}); {fix}")
     return meta, z
 
 
@@ -134,8 +134,8 @@ def _write(path, obs, u, meta):
     os.replace(tmp, path)
 
 
-def load_teacher(path, settings):
-    got = _read(path, settings, "teacher data")
+def load_teacher(path, settings, fix="use another --out"):
+    got = _read(path, settings, "teacher data", fix)
     if got is None:
         return {"episodes": [], "obs": [], "u": []}
     meta, z = got
@@ -196,18 +196,22 @@ def save_rounds(path, rounds, settings):
            {"settings": settings, "round_sizes": [len(o) for o, _ in rounds]})
 
 
-def load_pool(dirs, settings, have, fit_trajs):
+def load_pool(dirs, settings, have, fit_trajs, out=None):
     """(obs segments, u segments, report) of the pooled folders: each one's teacher episodes not in
     `have` ((traj, payload) pairs) and every DAgger round. SystemExit (one line, nothing written)
     for a folder without data, of other teacher settings, or with data of a trajectory outside
     `fit_trajs` (held out here, or beyond --train-n)."""
     obs, u, report = [], [], []
     have = set(have)
+    real = [os.path.realpath(d) for d in dirs]
+    for d, r in zip(dirs, real):
+        if real.count(r) > 1 or (out is not None and r == os.path.realpath(out)):
+            raise SystemExit(f"error: --pool {d}: given twice, or it is --out itself (its data would count twice)")
     for d in dirs:
         tpath, dpath = os.path.join(d, "teacher.npz"), os.path.join(d, "dagger.npz")
         if not os.path.exists(tpath):
             raise SystemExit(f"error: --pool {d}: no teacher.npz there")
-        got = load_teacher(tpath, settings)
+        got = load_teacher(tpath, settings, fix="pool runs of this run's robot, ILC and MDP settings only")
         rounds = []
         if os.path.exists(dpath):
             z = np.load(dpath, allow_pickle=False)
@@ -220,7 +224,7 @@ def load_pool(dirs, settings, have, fit_trajs):
                 raise SystemExit(f"error: --pool {d}: its DAgger rounds ran on trajectory {outside[0]}, which this "
                                  f"run holds out or does not teach (fitted: 0..{max(fit_trajs)})")
             rounds = list(zip(*_segments(z, meta["round_sizes"])))
-        added = 0
+        added, kgs = 0, set()
         for e, o, uu in zip(got["episodes"], got["obs"], got["u"]):
             key = (e["traj"], e["payload_kg"])
             if key in have or e["traj"] not in fit_trajs:
@@ -229,10 +233,11 @@ def load_pool(dirs, settings, have, fit_trajs):
             obs.append(o)
             u.append(uu)
             added += 1
+            kgs.add(e["payload_kg"])
         obs += [o for o, _ in rounds]
         u += [uu for _, uu in rounds]
-        report.append({"dir": d, "teacher_episodes_added": added, "dagger_rounds": len(rounds),
-                       "dagger_transitions": int(sum(len(o) for o, _ in rounds))})
+        report.append({"dir": d, "teacher_episodes_added": added, "teacher_payloads_kg": sorted(kgs),
+                       "dagger_rounds": len(rounds), "dagger_transitions": int(sum(len(o) for o, _ in rounds))})
     return obs, u, report
 
 
@@ -242,9 +247,12 @@ def main(argv=None):
     cfgs, applied = configs(ap, args.override)
     if args.holdout >= args.train_n:
         ap.error(f"--holdout {args.holdout} must be below --train-n {args.train_n}")
+    settings = _settings(args, cfgs)
+    fit_trajs = set(range(args.train_n - args.holdout))
+    if args.pool:  # checked before ILC practises or anything is written
+        load_pool(args.pool, settings, [], fit_trajs, out=args.out)
     os.makedirs(args.out, exist_ok=True)
     t_start = time.time()
-    settings = _settings(args, cfgs)
     trajs = tr.standard_set("train", n=max(args.train_n, 1000), cache_dir=args.cache_dir)
     data = collect(args, cfgs, trajs, os.path.join(args.out, "teacher.npz"), settings)
     sac_cfg, bc_cfg, mdp_cfg = cfgs["sac"], cfgs["bc"], cfgs["mdp"]
@@ -258,7 +266,7 @@ def main(argv=None):
     n_teacher = int(obs_fit.shape[0])
     pool_o, pool_u, pool_report = load_pool(
         args.pool, settings, [(data["episodes"][k]["traj"], data["episodes"][k]["payload_kg"]) for k in sel],
-        set(range(args.train_n - args.holdout)))
+        fit_trajs, out=args.out)
     if pool_o:
         obs_fit, u_fit = np.concatenate([obs_fit, *pool_o]), np.concatenate([u_fit, *pool_u])
     del pool_o, pool_u

@@ -150,24 +150,36 @@ def test_pool_adds_the_missing_teacher_episodes_and_all_dagger_rounds(tmp_path):
     mod = runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))
     s = {"hidden_seed": 0}
     # the pooled run taught trajectories 0 and 1 at 0 kg and 1 at 0.9 kg; this run already has (0, 0 kg)
-    _fake_run(mod, tmp_path / "a", [(0, 0.0), (1, 0.0), (1, 0.9)], [0, 1], s)
+    # and trajectory 3, which this run holds out (fitted: 0-2)
+    _fake_run(mod, tmp_path / "a", [(0, 0.0), (1, 0.0), (1, 0.9), (3, 0.0)], [0, 1], s)
     obs, u, rep = mod["load_pool"]([str(tmp_path / "a")], s, [(0, 0.0)], {0, 1, 2})
     # 2 teacher episodes of 2 states (values 1 and 1) and one round of 4 DAgger states (value -1)
     assert [o[:, 0].tolist() for o in obs] == [[1, 1], [1, 1], [-1, -1, -1, -1]]
-    assert rep == [{"dir": str(tmp_path / "a"), "teacher_episodes_added": 2, "dagger_rounds": 1, "dagger_transitions": 4}]
+    assert rep == [{"dir": str(tmp_path / "a"), "teacher_episodes_added": 2, "teacher_payloads_kg": [0.0, 0.9],
+                    "dagger_rounds": 1, "dagger_transitions": 4}]
 
 
-def test_pool_refuses_other_settings_and_held_out_trajectories_in_one_line(tmp_path):
+def test_pool_refuses_other_settings_held_out_trajectories_and_repeats_in_one_line(tmp_path):
     mod = runpy.run_path(os.path.join(os.path.dirname(__file__), "..", "experiments", "distill_ilc.py"))
-    _fake_run(mod, tmp_path / "a", [(0, 0.0)], [0, 5], {"hidden_seed": 0})
+    a = str(tmp_path / "a")
+    _fake_run(mod, a, [(0, 0.0)], [0, 5], {"hidden_seed": 0})
     before = open(tmp_path / "a" / "teacher.npz", "rb").read()
-    with pytest.raises(SystemExit, match="other settings"):
-        mod["load_pool"]([str(tmp_path / "a")], {"hidden_seed": 1}, [], {0, 1, 2})
-    with pytest.raises(SystemExit, match="trajectory 5, which this run holds out"):
-        mod["load_pool"]([str(tmp_path / "a")], {"hidden_seed": 0}, [], {0, 1, 2})
-    with pytest.raises(SystemExit, match="no teacher.npz"):
-        mod["load_pool"]([str(tmp_path / "missing")], {"hidden_seed": 0}, [], {0})
+    for args, msg in [(([a], {"hidden_seed": 1}, [], {0, 1, 2}), "other settings"),
+                      (([a], {"hidden_seed": 0}, [], {0, 1, 2}), "trajectory 5, which this run holds out"),
+                      (([str(tmp_path / "missing")], {"hidden_seed": 0}, [], {0}), "no teacher.npz"),
+                      (([a, a + "/"], {"hidden_seed": 0}, [], {0, 1, 2, 5}), "given twice"),
+                      (([a], {"hidden_seed": 0}, [], {0, 1, 2, 5}, a), "--out itself")]:
+        with pytest.raises(SystemExit) as e:
+            mod["load_pool"](*args)
+        assert msg in str(e.value) and "\n" not in str(e.value)
     assert open(tmp_path / "a" / "teacher.npz", "rb").read() == before
+
+
+def test_a_bad_pool_is_refused_before_the_teacher_runs(tmp_path, capsys):
+    out = tmp_path / "d"
+    with pytest.raises(SystemExit):
+        _cli(["--train-n", "3", "--holdout", "1", "--pool", str(tmp_path / "missing"), "--out", str(out)])
+    assert not out.exists()
 
 
 def test_segments_read_each_array_of_the_file_once():
