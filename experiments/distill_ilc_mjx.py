@@ -38,8 +38,9 @@ Resumable runs (commands of bounded length, e.g. 10 minutes each):
 next round). --resume, with the same settings (--dagger-rounds and --time-limit-s may differ), reads
 them back, continues after the last round whose file is complete (a later round's is redone) and fits
 a new final clone. The wall-clock goes on from the earlier calls' last record in distill.json (each
-call's own is in "calls"), so a curve spans the calls; the time between calls, and a killed call's
-time after its last record, are not counted (the commands' own wall times bound the total).
+call's own is in "calls"), so a curve spans the calls and includes the earlier calls' final fits;
+the time between calls, and a killed call's time after its last record, are not counted (the
+commands' own wall times bound the total).
 """
 
 from __future__ import annotations
@@ -173,15 +174,21 @@ def read_resume(out, settings, template):
                          f"use the same options or another --out")
     with open(djson) as fh:
         rep = json.load(fh)
-    z = np.load(tpath)
-    teacher = {k: z[k] for k in ("tapes", "obs", "u", "sums", "aborted")}
+    try:
+        with np.load(tpath) as z:
+            teacher = {k: z[k] for k in ("tapes", "obs", "u", "sums", "aborted")}
+    except Exception as e:  # a truncated or foreign file
+        raise ValueError(f"--resume: {tpath} is unreadable ({type(e).__name__}: {e})") from None
     rounds, params = [], None
     for r in range(len(rep["rounds"])):
         if not os.path.exists(_round_path(res_dir, r)):
             break
-        zr = np.load(_round_path(res_dir, r))
-        rounds.append((zr["obs"], zr["u"]))
-        params = {k[len("clone|"):].replace("|", "/"): zr[k] for k in zr.files if k.startswith("clone|")}
+        try:
+            with np.load(_round_path(res_dir, r)) as zr:
+                rounds.append((zr["obs"], zr["u"]))
+                params = agent_io.npz_paths(zr, "clone/")
+        except Exception as e:
+            raise ValueError(f"--resume: {_round_path(res_dir, r)} is unreadable ({type(e).__name__}: {e})") from None
     if params is not None:
         params = agent_io._fill(template, params, Path(_round_path(res_dir, len(rounds) - 1)), "the round's clone")
     return {"report": rep, "teacher": teacher, "rounds": rounds, "params": params}
@@ -207,12 +214,16 @@ def main(argv=None):
     res_dir = os.path.join(args.out, "resume")
     try:
         prev = read_resume(args.out, settings, agent.actor_params) if args.resume else None
-    except (ValueError, OSError, KeyError, agent_io.CheckpointError) as e:
+    except (ValueError, OSError, agent_io.CheckpointError) as e:
         ap.error(one_line(e))
     if prev is not None and len(prev["rounds"]) >= args.dagger_rounds and prev["report"].get("final"):
         ap.error(f"--resume: {args.out} already has {len(prev['rounds'])} DAgger rounds and a final clone; "
                  f"ask for more --dagger-rounds")
     resumable = args.resumable or args.resume
+    if resumable and os.path.isdir(res_dir):  # a write killed with its call leaves a temporary behind
+        for f in os.listdir(res_dir):
+            if f.startswith(".") and f.endswith(".tmp.npz"):
+                os.remove(os.path.join(res_dir, f))
     # the clock goes on from the earlier calls' last record; each call's own time is kept in `calls`
     calls = list(prev["report"].get("calls", [])) if prev else []
     t_start = time.time() - (prev["report"]["wall_s"] if prev else 0.0)
@@ -294,7 +305,10 @@ def main(argv=None):
             del o_all
             params = prev["params"]
         curve = list(prev["report"]["rounds"][:len(prev["rounds"])])
+        prev["rounds"] = None
         best = dict(prev["report"].get("best") or {})
+        if best.get("stage") == "final clone":  # its `final` entry is replaced by this call's
+            best["stage"] = f"final clone of call {len(calls) - 1}"
 
     def save(params, stage, final=None, score=None):
         """The clone as an online checkpoint and distill.json so far (after every round, so that an
@@ -324,6 +338,15 @@ def main(argv=None):
         provenance.write_json(os.path.join(args.out, "distill.json"), out)
         return ckpt
 
+    def check_writes(wait=False):
+        """SystemExit in one line if a resume file could not be written (the run's checkpoint and
+        distill.json are kept; only its resumability is lost)."""
+        for f in pending:
+            if (wait or f.done()) and f.exception() is not None:
+                e = f.exception()
+                raise SystemExit(f"error: resume data could not be written to {res_dir} ({type(e).__name__}: {e}); "
+                                 f"the clone and distill.json so far are in {args.out}")
+
     for r in range(len(curve), args.dagger_rounds):
         if args.time_limit_s is not None and time.time() - t_call > args.time_limit_s:
             print(f"time limit: {r} of {args.dagger_rounds} DAgger rounds done", flush=True)
@@ -345,8 +368,9 @@ def main(argv=None):
         curve.append(row)
         save(params, f"round {r} clone", score=v)
         if resumable:
-            clone = {"clone|" + k.replace("/", "|"): a for k, a in agent_io._to_numpy(params)}
-            pending.append(writer.submit(_write_npz, _round_path(res_dir, r), obs=o_r, u=u_r, **clone))
+            check_writes()
+            pending.append(writer.submit(_write_npz, _round_path(res_dir, r), obs=o_r, u=u_r,
+                                         **agent_io.tree_to_npz(params, "clone/")))
         print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
               f"aborts {va:.2f}); +{len(o_r)} states ({clock():.0f} s)", flush=True)
 
@@ -359,10 +383,9 @@ def main(argv=None):
     print(f"final clone: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "
           f"({base_val / v:.2f}x, aborts {va:.2f}) ({clock():.0f} s)", flush=True)
 
-    for f in pending:  # the resume files are complete before the run says it is
-        f.result()
-    writer.shutdown()
     ckpt = save(params, "final clone", final, score=v)
+    writer.shutdown(wait=True)  # the resume files are complete before the run says it is done
+    check_writes(wait=True)
     print(f"wrote {ckpt} and {os.path.join(args.out, 'distill.json')}; the best clone on validation: "
           f"{best['stage']}, {best['improvement_x']:.2f}x at {best['wall_s']:.0f} s ({best['checkpoint']})")
 

@@ -33,9 +33,10 @@ FRAC=$(python3 -c "print(min(0.9, 0.92 / ${#NAMES[@]}))")
 command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 W=${WORK:-/tmp/distill_work}; RES_ARGS=()
 if [ -n "${RESUME:-}" ]; then RES_ARGS=(--resume); W=${WORK:-runs/gpu_distill}
-elif [ -n "${RESUMABLE:-}" ]; then RES_ARGS=(--resumable); W=${WORK:-runs/gpu_distill}; rm -rf "$W"
+elif [ -n "${RESUMABLE:-}" ]; then RES_ARGS=(--resumable); W=${WORK:-runs/gpu_distill}  # a fresh run per named variant
 else rm -rf "$W"; fi
 mkdir -p "$W"
+[ -n "${RESUMABLE:-}" ] && [ -z "${RESUME:-}" ] && for n in "${NAMES[@]}"; do rm -rf "${W:?}/$n" "$W/$n.log"; done
 for n in "${NAMES[@]}"; do
   [ -v "V[$n]" ] || { echo "unknown variant $n (known: ${!V[*]})"; exit 2; }
   [ "${ENVKIND:-mjx}" = toy ] && V[$n]=""

@@ -84,6 +84,18 @@ def _to_numpy(tree) -> list[tuple[str, np.ndarray]]:
     return [(k, np.asarray(v)) for k, v in _flat(host)]
 
 
+def tree_to_npz(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    """A pytree's leaves by leaf path, as np.savez keyword arrays ('/' stored as '|'; `prefix`
+    names a sub-tree inside a file that holds several)."""
+    return {(prefix + k).replace("/", "|"): v for k, v in _to_numpy(tree)}
+
+
+def npz_paths(z, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays of a file written from `tree_to_npz`, by leaf path (only those under `prefix`,
+    which is stripped); `_fill` puts them back into a pytree."""
+    return {k.replace("|", "/")[len(prefix):]: z[k] for k in z.files if k.replace("|", "/").startswith(prefix)}
+
+
 def _size(shape) -> int:
     return int(np.prod(shape, dtype=np.int64))
 
@@ -308,7 +320,7 @@ def read_online(path) -> OnlineFiles:
         sac_cfg = sac.SACConfig.from_dict(state["configs"]["sac"])
         mdp_cfg = mdp.MDPConfig.from_dict(state["configs"]["mdp"])
         with np.load(d / "agent.npz") as f:
-            flat = {k.replace("|", "/"): f[k] for k in f.files}
+            flat = npz_paths(f)
     except CheckpointError:
         raise
     except Exception as e:

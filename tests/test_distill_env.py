@@ -135,7 +135,9 @@ def test_a_run_resumed_after_one_round_repeats_the_uninterrupted_run(tmp_path):
     assert [r["validation_sum_error"] for r in two["rounds"]] == [r["validation_sum_error"] for r in one["rounds"]]
     assert two["final"]["validation_sum_error"] == one["final"]["validation_sum_error"]
     assert [c["start_round"] for c in two["calls"]] == [0, 1]
-    assert two["wall_s"] >= two["calls"][1]["wall_s_at_start"] + two["calls"][1]["call_wall_s"] - 1e-6
+    # the clock goes on from the first call's last record: round 1 comes after it
+    assert two["calls"][1]["wall_s_at_start"] >= two["calls"][0]["call_wall_s"] - 1e-6
+    assert two["rounds"][1]["wall_s"] > two["calls"][1]["wall_s_at_start"]
     assert sorted(os.listdir(tmp_path / "two" / "resume")) == ["round_0000.npz", "round_0001.npz", "round_0002.npz",
                                                                "settings.json", "teacher.npz"]
     from srcp_jax import policy
@@ -170,3 +172,20 @@ def test_resume_refuses_other_settings_naming_them_in_one_line(tmp_path, capsys)
         _main([*TOY, "--resume", "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert "other settings" in err and "batch" in err and "episodes" in err and "\n" not in err
+
+
+@pytest.mark.slow
+def test_resume_redoes_a_round_whose_file_is_missing_and_clears_temporaries(tmp_path):
+    # two rounds, then round 1's file lost and a killed write's temporary left: --resume to three
+    # redoes round 1 from round 0's clone, so the curve is the uninterrupted one's
+    _main([*TOY, "--dagger-rounds", "3", "--out", str(tmp_path / "one")])
+    _main([*TOY, "--dagger-rounds", "2", "--resumable", "--out", str(tmp_path / "two")])
+    res = tmp_path / "two" / "resume"
+    os.remove(res / "round_0001.npz")
+    (res / ".round_0001.npz.1.2.tmp.npz").write_bytes(b"partial")
+    _main([*TOY, "--dagger-rounds", "3", "--resume", "--out", str(tmp_path / "two")])
+    one, two = (json.loads((tmp_path / n / "distill.json").read_text()) for n in ("one", "two"))
+    assert [r["validation_sum_error"] for r in two["rounds"]] == [r["validation_sum_error"] for r in one["rounds"]]
+    assert [c["start_round"] for c in two["calls"]] == [0, 1]
+    assert sorted(os.listdir(res)) == ["round_0000.npz", "round_0001.npz", "round_0002.npz", "settings.json",
+                                       "teacher.npz"]

@@ -199,11 +199,11 @@ class OnlineTrainer:
             if not path.is_file():
                 raise FileNotFoundError(f"resume: {path} is missing (actor_bc_target='init' needs the run's anchor actor)")
             with np.load(path) as z:
-                saved = {k.replace("|", "/"): z[k] for k in z.files}
+                saved = agent_io.npz_paths(z)
             return agent_io._fill(jax.eval_shape(lambda: actor), saved, path, "anchor actor")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = provenance.temp_path(path)
-        np.savez(tmp, **{k.replace("/", "|"): v for k, v in agent_io._to_numpy(actor)})
+        np.savez(tmp, **agent_io.tree_to_npz(actor))
         os.replace(tmp, path)
         return actor
 

@@ -101,8 +101,7 @@ def save_checkpoint(run_dir, st: OnlineState, keep: int = 2) -> Path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    flat = dict(agent_io._to_numpy({"agent": st.agent, "acting": st.acting_params}))
-    np.savez(tmp / "agent.npz", **{k.replace("/", "|"): v for k, v in flat.items()})
+    np.savez(tmp / "agent.npz", **agent_io.tree_to_npz({"agent": st.agent, "acting": st.acting_params}))
     state = {"format": ONLINE_FORMAT, "episode": st.episode, "transitions": st.transitions, "updates": st.updates,
              "robot_time_s": st.robot_time_s, "eval_robot_time_s": st.eval_robot_time_s, "wall_s": st.wall_s,
              "configs": {"sac": st.sac_cfg.to_dict(), "mdp": st.mdp_cfg.to_dict(), "online": st.ocfg.to_dict()},
