@@ -128,10 +128,8 @@ def _segments(z, sizes):
 
 def _write(path, obs, u, meta):
     """obs and u segments concatenated, with `meta` as JSON, written atomically to `path`."""
-    tmp = provenance.temp_path(path)
-    np.savez(tmp, obs=np.concatenate(obs).astype(np.float32), u=np.concatenate(u).astype(np.float32),
-             meta=json.dumps(meta))
-    os.replace(tmp, path)
+    provenance.write_npz(path, obs=np.concatenate(obs).astype(np.float32), u=np.concatenate(u).astype(np.float32),
+                         meta=json.dumps(meta))
 
 
 def load_teacher(path, settings, fix="use another --out"):

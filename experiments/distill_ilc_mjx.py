@@ -146,13 +146,6 @@ def _settings(config: dict) -> dict:
     return json.loads(json.dumps({k: v for k, v in config.items() if k not in _CALL_KEYS}, sort_keys=True, default=str))
 
 
-def _write_npz(path, **arrays):
-    """`arrays` written to `path` whole or not at all (temporary name, then os.replace)."""
-    tmp = provenance.temp_path(path)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
 def _round_path(res_dir, r):
     return os.path.join(res_dir, f"round_{r:04d}.npz")
 
@@ -275,7 +268,7 @@ def main(argv=None):
                 if f.startswith("round_"):
                     os.remove(os.path.join(res_dir, f))
             provenance.write_json(os.path.join(res_dir, "settings.json"), settings)
-            pending.append(writer.submit(_write_npz, os.path.join(res_dir, "teacher.npz"), tapes=tapes,
+            pending.append(writer.submit(provenance.write_npz, os.path.join(res_dir, "teacher.npz"), tapes=tapes,
                                          obs=teacher_o, u=teacher_u, sums=sums, aborted=aborted))
 
     # everything so far, on the device, in buffers whose capacity doubles (BC compiles once per capacity)
@@ -369,7 +362,7 @@ def main(argv=None):
         save(params, f"round {r} clone", score=v)
         if resumable:
             check_writes()
-            pending.append(writer.submit(_write_npz, _round_path(res_dir, r), obs=o_r, u=u_r,
+            pending.append(writer.submit(provenance.write_npz, _round_path(res_dir, r), obs=o_r, u=u_r,
                                          **agent_io.tree_to_npz(params, "clone/")))
         print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
               f"aborts {va:.2f}); +{len(o_r)} states ({clock():.0f} s)", flush=True)

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 from pathlib import Path
 from typing import Callable, Optional
@@ -136,9 +135,7 @@ def record_one(robot, trajs: tr.TrajectorySet, i: int, correction_scale: float, 
 
 
 def _write_part(path: Path, arrays: dict, settings_json: str):
-    tmp = provenance.temp_path(path)
-    np.savez(tmp, settings_json=np.array(settings_json), **arrays)
-    os.replace(tmp, path)
+    provenance.write_npz(path, settings_json=np.array(settings_json), **arrays)
 
 
 def _read_part(path: Path, settings_json: str) -> dict:

@@ -11,6 +11,8 @@ import threading
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
+
 
 def git_commit(root: str | None = None) -> str:
     """HEAD (+ '-dirty'), or the commit named by $SRCP_GIT_COMMIT where one is set (marked as
@@ -95,6 +97,13 @@ def write_json(path: str, payload: dict) -> None:
     with open(tmp, "w") as fh:
         json.dump(payload, fh, indent=2, default=_default)
     os.replace(tmp, path)  # atomic: an interrupted write never clobbers an earlier result
+
+
+def write_npz(path, compressed: bool = False, **arrays) -> None:
+    """`arrays` written to `path` (np.savez, or np.savez_compressed) whole or not at all."""
+    tmp = temp_path(path)
+    (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+    os.replace(tmp, path)
 
 
 def _default(o):

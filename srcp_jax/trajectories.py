@@ -556,9 +556,7 @@ class TrajectorySet:
             if "/" in key or not key:
                 raise ValueError(f"extras key {key!r} must be a non-empty name without '/'")
             arrays[f"extra__{key}"] = np.asarray(v)
-        tmp = provenance.temp_path(path)
-        np.savez_compressed(tmp, metadata_json=np.array(meta_json), **arrays)
-        os.replace(tmp, path)
+        provenance.write_npz(path, compressed=True, metadata_json=np.array(meta_json), **arrays)
         json_path = path.with_suffix(".json")
         tmp = provenance.temp_path(json_path)
         tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import threading
 import time
 from pathlib import Path
@@ -202,9 +201,7 @@ class OnlineTrainer:
                 saved = agent_io.npz_paths(z)
             return agent_io._fill(jax.eval_shape(lambda: actor), saved, path, "anchor actor")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = provenance.temp_path(path)
-        np.savez(tmp, **agent_io.tree_to_npz(actor))
-        os.replace(tmp, path)
+        provenance.write_npz(path, **agent_io.tree_to_npz(actor))
         return actor
 
     def _keep_if_best(self, ev: dict) -> bool:
