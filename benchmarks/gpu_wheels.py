@@ -65,7 +65,10 @@ def main(argv=None) -> None:
     if not wheels:
         raise SystemExit(f"gpu_wheels: no wheels in {a.dest}")
     for w in wheels:
-        n = slim(w)
+        try:
+            n = slim(w)
+        except zipfile.BadZipFile:
+            raise SystemExit(f"gpu_wheels: {w} is not a wheel (not a zip file); download it again") from None
         print(f"{w.name}: {w.stat().st_size / 1e6:.1f} MB" + (f" ({n} files of {DROP[0]} removed)" if n else ""))
     print(f"total {sum(w.stat().st_size for w in wheels) / 2**20:.1f} MiB in {a.dest}")
 

@@ -37,6 +37,10 @@ def test_slim_drops_test_data_and_its_record_lines_only(tmp_path, gw):
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_an_empty_folder_is_a_one_line_error(tmp_path, gw):
+def test_an_empty_folder_and_a_broken_wheel_are_one_line_errors(tmp_path, gw):
     with pytest.raises(SystemExit, match="no wheels in"):
         gw["main"](["--dest", str(tmp_path), "--no-download"])
+    (tmp_path / "broken-1.0-py3-none-any.whl").write_bytes(b"not a zip")
+    with pytest.raises(SystemExit, match="broken-1.0-py3-none-any.whl is not a wheel"):
+        gw["main"](["--dest", str(tmp_path), "--no-download"])
+    assert [p.name for p in tmp_path.iterdir()] == ["broken-1.0-py3-none-any.whl"]  # nothing written
