@@ -52,9 +52,10 @@ def _episode(env, traj, u, tol=None):
     if tol is not None:
         env = ToyEnv(np.asarray(env.bank_q), np.asarray(env.bank_qd), np.asarray(env.bank_len), path_tolerance=tol)
     s = env.reset(jax.random.PRNGKey(0), traj)
+    step = jax.jit(env.step)  # one compiled step instead of op-by-op dispatch
     out = []
     for _ in range(int(env.bank_len[traj]) - 1):
-        s = env.step(s, u)
+        s = step(s, u)
         out.append(s)
         if bool(s.terminal | s.truncated):
             break
@@ -82,7 +83,8 @@ def test_toy_env_episode_convention_and_mdp(envs):
     e_ss = np.abs(np.asarray(env.dynamics.steady_offset)).sum()
     assert float(last.metrics["e_q"]) > 0.5 * e_ss
     # different reset keys draw different trajectories
-    trajs = {int(env.reset(jax.random.PRNGKey(k)).traj) for k in range(8)}
+    reset = jax.jit(env.reset)
+    trajs = {int(reset(jax.random.PRNGKey(k)).traj) for k in range(8)}
     assert len(trajs) > 1
 
 
