@@ -24,6 +24,12 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
 4. The clone (a round's or the final one) with the lowest validation Σ is kept as <out>/best/ckpt,
    rewritten whenever a later clone scores lower; distill.json's "best" says which it is.
 
+The fits draw from at most --fit-capacity transitions, held on the device (default 2^25, 15 GiB of
+states): past it, each new transition replaces a stored one by reservoir sampling, so that the stored
+ones stay a uniform sample of all seen (a round's and the final fit's `fit_transitions` and
+`seen_transitions` in distill.json). Without the cap, 33 M transitions (32 rounds of 8,192 episodes)
+ran out of an H100's 80 GB.
+
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
 wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>, and
 refuses an <out> that already holds a distillation unless --resume is given.
@@ -86,6 +92,10 @@ def build_parser():
     ap.add_argument("--round-bc-steps", type=positive_int, default=10_000, help="BC steps of each round's fit")
     ap.add_argument("--final-init", choices=("last", "fresh"), default="last",
                     help="the final fit continues from the last round's clone, or starts from a fresh network")
+    ap.add_argument("--fit-capacity", type=positive_int, default=2**25,
+                    help="the most transitions the fits draw from, held on the device (default 2^25, 15 GiB of "
+                         "states); beyond it each new one replaces a stored one by reservoir sampling, so the "
+                         "stored ones stay a uniform sample of all seen")
     ap.add_argument("--validation-n", type=positive_int, default=100, help="MJX validation episodes (nominal model)")
     ap.add_argument("--seed", type=int, default=0, help="physics draws and encoder noise")
     ap.add_argument("--time-limit-s", type=positive_float, default=None,
@@ -201,7 +211,7 @@ def main(argv=None):
               "sac": sac_cfg.to_dict(), "mdp": mdp_cfg.to_dict(), "bc": bc_cfg.to_dict(), "ilc": ilc_cfg.to_dict(),
               "overrides": dict(applied), "episodes": args.episodes, "batch": args.batch,
               "dagger_rounds": args.dagger_rounds, "round_bc_steps": args.round_bc_steps, "final_init": args.final_init,
-              "validation_n": args.validation_n, "seed": args.seed}
+              "validation_n": args.validation_n, "seed": args.seed, "fit_capacity": args.fit_capacity}
     settings = _settings(config)
     agent = sac.create_agent(jax.random.PRNGKey(bc_cfg.seed), sac_cfg)
     res_dir = os.path.join(args.out, "resume")
@@ -271,18 +281,30 @@ def main(argv=None):
             pending.append(writer.submit(provenance.write_npz, os.path.join(res_dir, "teacher.npz"), tapes=tapes,
                                          obs=teacher_o, u=teacher_u, sums=sums, aborted=aborted))
 
-    # everything so far, on the device, in buffers whose capacity doubles (BC compiles once per capacity)
-    dev = {"o": jnp.asarray(teacher_o), "u": jnp.asarray(teacher_u), "n": len(teacher_o)}
+    # the fits' data on the device, in buffers whose capacity doubles up to --fit-capacity (BC compiles
+    # once per capacity); n rows stored, `seen` offered; past the capacity, reservoir sampling
+    cap0 = min(len(teacher_o), args.fit_capacity)
+    dev = {"o": jnp.zeros((cap0, teacher_o.shape[1]), jnp.float32), "u": jnp.zeros((cap0, teacher_u.shape[1]), jnp.float32),
+           "n": 0, "seen": 0}
 
     def append(o, u):
-        n, cap = dev["n"], dev["o"].shape[0]
-        if n + len(o) > cap:
-            new_cap = max(2 * cap, n + len(o))
-            dev["o"] = jnp.zeros((new_cap, o.shape[1]), jnp.float32).at[:n].set(dev["o"][:n])
-            dev["u"] = jnp.zeros((new_cap, u.shape[1]), jnp.float32).at[:n].set(dev["u"][:n])
-        dev["o"] = jax.lax.dynamic_update_slice_in_dim(dev["o"], jnp.asarray(o), n, axis=0)
-        dev["u"] = jax.lax.dynamic_update_slice_in_dim(dev["u"], jnp.asarray(u), n, axis=0)
-        dev["n"] = n + len(o)
+        n, cap, m = dev["n"], dev["o"].shape[0], len(o)
+        k = min(m, args.fit_capacity - n)  # rows that find a free slot
+        if k > 0:
+            if n + k > cap:
+                new_cap = min(max(2 * cap, n + k), args.fit_capacity)
+                dev["o"] = jnp.zeros((new_cap, o.shape[1]), jnp.float32).at[:n].set(dev["o"][:n])
+                dev["u"] = jnp.zeros((new_cap, u.shape[1]), jnp.float32).at[:n].set(dev["u"][:n])
+            dev["o"] = jax.lax.dynamic_update_slice_in_dim(dev["o"], jnp.asarray(o[:k]), n, axis=0)
+            dev["u"] = jax.lax.dynamic_update_slice_in_dim(dev["u"], jnp.asarray(u[:k]), n, axis=0)
+            dev["n"] = n + k
+        if k < m:
+            rows, slots = de.reservoir_slots(dev["seen"] + k, m - k, args.fit_capacity, bc_cfg.seed)
+            dev["o"] = dev["o"].at[jnp.asarray(slots)].set(jnp.asarray(o[k:][rows]))
+            dev["u"] = dev["u"].at[jnp.asarray(slots)].set(jnp.asarray(u[k:][rows]))
+        dev["seen"] += m
+
+    append(teacher_o, teacher_u)
 
     def fit(params, steps, seed):
         t0 = time.time()
@@ -292,10 +314,8 @@ def main(argv=None):
 
     params, curve, best = agent.actor_params, [], {}  # best: the lowest-validation clone so far
     if prev is not None:
-        if prev["rounds"]:
-            o_all = np.concatenate([o for o, _ in prev["rounds"]])
-            append(o_all, np.concatenate([u for _, u in prev["rounds"]]))
-            del o_all
+        for o_r, u_r in prev["rounds"]:  # round by round, as the uninterrupted run appended them
+            append(o_r, u_r)
             params = prev["params"]
         curve = list(prev["report"]["rounds"][:len(prev["rounds"])])
         prev["rounds"] = None
@@ -355,7 +375,7 @@ def main(argv=None):
             u_r.append(uu)
         o_r, u_r = np.concatenate(o_r), np.concatenate(u_r)
         append(o_r, u_r)
-        row = {"round": r, "fit_transitions": n_fit, "bc_wall_s": bc_s, "loss_last_100": float(losses[-100:].mean()),
+        row = {"round": r, "fit_transitions": n_fit, "seen_transitions": dev["seen"] - len(o_r), "bc_wall_s": bc_s, "loss_last_100": float(losses[-100:].mean()),
                "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v,
                "wall_s": t_clone}
         curve.append(row)
@@ -370,7 +390,7 @@ def main(argv=None):
     params, losses, n_fit, bc_s = fit(agent.actor_params if args.final_init == "fresh" or not curve else params,
                                       bc_cfg.steps, bc_cfg.seed)
     v, va = validate(eval_env, params, sac_cfg, args.validation_n, args.seed)
-    final = {"fit_transitions": n_fit, "bc_steps": bc_cfg.steps, "bc_wall_s": bc_s,
+    final = {"fit_transitions": n_fit, "seen_transitions": dev["seen"], "bc_steps": bc_cfg.steps, "bc_wall_s": bc_s,
              "loss_first_100": float(losses[:100].mean()), "loss_last_100": float(losses[-100:].mean()),
              "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v, "wall_s": clock()}
     print(f"final clone: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "

@@ -37,14 +37,20 @@ elif [ -n "${RESUMABLE:-}" ]; then RES_ARGS=(--resumable); W=${WORK:-runs/gpu_di
 else rm -rf "$W"; fi
 mkdir -p "$W"
 [ -n "${RESUMABLE:-}" ] && [ -z "${RESUME:-}" ] && for n in "${NAMES[@]}"; do rm -rf "${W:?}/$n" "$W/$n.log"; done
+PIDS=()
 for n in "${NAMES[@]}"; do
   [ -v "V[$n]" ] || { echo "unknown variant $n (known: ${!V[*]})"; exit 2; }
   [ "${ENVKIND:-mjx}" = toy ] && V[$n]=""
   XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout "${KILL_S:-560}" python3 experiments/distill_ilc_mjx.py --env "${ENVKIND:-mjx}" \
     --episodes "$EPISODES" --batch "$BATCH" --dagger-rounds "$ROUNDS" --round-bc-steps "$ROUND_STEPS" \
     --override bc.batch_size=1024 --override bc.steps="$FINAL_STEPS" --time-limit-s "$TL" ${V[$n]} "${RES_ARGS[@]}" --out "$W/$n" >> "$W/$n.log" 2>&1 &
+  PIDS+=($!)
 done
-wait
+FAILED=()
+for i in "${!NAMES[@]}"; do
+  wait "${PIDS[$i]}"; rc=$?
+  [ $rc -eq 0 ] || FAILED+=("${NAMES[$i]} ($([ $rc -eq 124 ] && echo "stopped at KILL_S" || echo "exit $rc"))")
+done
 for n in "${NAMES[@]}"; do
   cp "$W/$n.log" "$W/$n/log.txt" 2>/dev/null
   tar -C "$W/$n" --exclude=./resume -czf "$OUT/$n.tar.gz" .
@@ -69,3 +75,6 @@ for n, d in rows.items():
     bst = f"best {b['improvement_x']:.2f}x ({b['stage']}, {b['wall_s']:.0f} s)" if b else "best (none)"
     print(f"{n:<14} {t[0]:7.2f}->{t[-1]:6.2f} {d['validation_baseline']['sum_error']:6.2f} {rs}  {fin} {d['wall_s']:.0f}s {bst}")
 EOF
+# a variant that did not finish (crashed, or stopped at KILL_S without its final clone) fails the command;
+# what it wrote is packed above all the same
+[ ${#FAILED[@]} -eq 0 ] || { echo "not finished: ${FAILED[*]}"; exit 1; }

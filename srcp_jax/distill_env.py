@@ -187,3 +187,21 @@ def masked_pairs(res, tape) -> tuple[np.ndarray, np.ndarray]:
     """(obs, u) rows of the steps that were sent: a rollout's states labelled with `tape`."""
     m = np.asarray(res["alive"])
     return np.asarray(res["obs"])[m], np.asarray(tape)[m]
+
+
+def reservoir_slots(seen: int, m: int, capacity: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reservoir sampling (Vitter's Algorithm R) for a block of m rows arriving after `seen` rows,
+    when all `capacity` slots are taken (seen >= capacity): row j (the (seen + j)-th row overall)
+    replaces the stored row in a slot drawn from [0, seen + j] if the draw is below `capacity`, so
+    the stored rows stay a uniform sample of all rows seen. Returns (rows, slots), unique slots, a
+    later row winning a slot drawn twice (as the sequential algorithm). The draws depend on (seed,
+    seen) only, so a run that sends the same blocks repeats them."""
+    if seen < capacity:
+        raise ValueError(f"reservoir_slots: {seen} rows seen is below the capacity {capacity}; fill the free slots first")
+    t = seen + np.arange(m, dtype=np.int64)
+    s = np.random.default_rng([seed, seen]).integers(0, t + 1)
+    rows = np.nonzero(s < capacity)[0]
+    slots = s[rows]
+    _, last = np.unique(slots[::-1], return_index=True)  # the last occurrence of each slot
+    keep = np.sort(len(rows) - 1 - last)
+    return rows[keep], slots[keep]

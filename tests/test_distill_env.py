@@ -64,6 +64,30 @@ def test_a_policy_run_replayed_as_a_tape_is_the_same_execution():
         de.run_episodes(env, keys, keys, np.arange(4))
 
 
+def test_reservoir_keeps_a_uniform_sample_of_every_row_seen():
+    # 1000 rows through 100 slots in blocks of 50: each row is stored with probability 100/1000
+    C, N, B, seeds = 100, 1000, 50, 400
+    counts = np.zeros(N)
+    for seed in range(seeds):
+        buf = np.arange(C)  # the first C rows fill the slots
+        for seen in range(C, N, B):
+            rows, slots = de.reservoir_slots(seen, B, C, seed)
+            assert len(np.unique(slots)) == len(slots) and slots.max(initial=0) < C
+            buf[slots] = seen + rows
+        counts[buf] += 1
+    p = counts / seeds
+    for part in (p[:100], p[100:550], p[550:]):  # early, middle and late rows alike
+        assert abs(part.mean() - 0.1) < 0.01
+    # the same (seed, seen) draws the same slots; a slot drawn twice goes to the later row
+    a, b = de.reservoir_slots(5, 2000, 3, 7), de.reservoir_slots(5, 2000, 3, 7)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and sorted(a[1]) == [0, 1, 2]
+    t = 5 + np.arange(2000)
+    s = np.random.default_rng([7, 5]).integers(0, t + 1)
+    assert all(a[0][a[1] == k][0] == np.nonzero(s == k)[0].max() for k in range(3))
+    with pytest.raises(ValueError, match="below the capacity"):
+        de.reservoir_slots(2, 4, 3, 0)
+
+
 def test_length_batches_sort_by_length():
     got = de.length_batches(np.array([5, 3, 9, 3, 7]), 2)
     assert [g.tolist() for g in got] == [[1, 3], [0, 4], [2]]
@@ -127,11 +151,18 @@ TOY = ["--env", "toy", "--train-n", "16", "--episodes", "16", "--batch", "8", "-
 @pytest.mark.slow
 def test_a_run_resumed_after_one_round_repeats_the_uninterrupted_run(tmp_path):
     # three rounds in one call, and one round then a --resume to three: the same data and seeds, so
-    # the same validation curve, final score and final clone; the second call's rounds are 1 and 2
-    _main([*TOY, "--dagger-rounds", "3", "--out", str(tmp_path / "one")])
-    _main([*TOY, "--dagger-rounds", "1", "--resumable", "--out", str(tmp_path / "two")])
-    _main([*TOY, "--dagger-rounds", "3", "--resume", "--out", str(tmp_path / "two")])
+    # the same validation curve, final score and final clone; the second call's rounds are 1 and 2.
+    # The fits hold at most 1000 of the 710 teacher + 710 per round transitions: from round 0's
+    # states on, reservoir sampling, which the resumed run repeats too.
+    cap = ["--fit-capacity", "1000"]
+    _main([*TOY, *cap, "--dagger-rounds", "3", "--out", str(tmp_path / "one")])
+    _main([*TOY, *cap, "--dagger-rounds", "1", "--resumable", "--out", str(tmp_path / "two")])
+    _main([*TOY, *cap, "--dagger-rounds", "3", "--resume", "--out", str(tmp_path / "two")])
     one, two = (json.loads((tmp_path / n / "distill.json").read_text()) for n in ("one", "two"))
+    assert one["teacher"]["transitions"] == 710
+    fits = [(r["fit_transitions"], r["seen_transitions"]) for r in one["rounds"] + [one["final"]]]
+    assert fits == [(710, 710), (1000, 1420), (1000, 2130), (1000, 2840)]
+    assert [(r["fit_transitions"], r["seen_transitions"]) for r in two["rounds"] + [two["final"]]] == fits
     assert [r["validation_sum_error"] for r in two["rounds"]] == [r["validation_sum_error"] for r in one["rounds"]]
     assert two["final"]["validation_sum_error"] == one["final"]["validation_sum_error"]
     assert [c["start_round"] for c in two["calls"]] == [0, 1]
