@@ -24,11 +24,13 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
 4. The clone (a round's or the final one) with the lowest validation Σ is kept as <out>/best/ckpt,
    rewritten whenever a later clone scores lower; distill.json's "best" says which it is.
 
-The fits draw from at most --fit-capacity transitions, held on the device (default 2^25, 15 GiB of
+The fits draw from at most --fit-capacity transitions, held on the device (default 2^24, 7 GiB of
 states): past it, each new transition replaces a stored one by reservoir sampling, so that the stored
 ones stay a uniform sample of all seen (a round's and the final fit's `fit_transitions` and
-`seen_transitions` in distill.json). Without the cap, 33 M transitions (32 rounds of 8,192 episodes)
-ran out of an H100's 80 GB.
+`seen_transitions` in distill.json). On an H100 (80 GB, 8,192 episodes) the fit ran out of memory
+when its buffer grew past 32.7 M transitions, with no cap and with a cap of 2^25: the old and new
+buffers and the fit's copy of one (15 GiB each) did not fit beside the env's programs; the growth
+to 32.7 M (7 + 15 + 15 GiB) did.
 
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
 wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>, and
@@ -92,8 +94,8 @@ def build_parser():
     ap.add_argument("--round-bc-steps", type=positive_int, default=10_000, help="BC steps of each round's fit")
     ap.add_argument("--final-init", choices=("last", "fresh"), default="last",
                     help="the final fit continues from the last round's clone, or starts from a fresh network")
-    ap.add_argument("--fit-capacity", type=positive_int, default=2**25,
-                    help="the most transitions the fits draw from, held on the device (default 2^25, 15 GiB of "
+    ap.add_argument("--fit-capacity", type=positive_int, default=2**24,
+                    help="the most transitions the fits draw from, held on the device (default 2^24, 7 GiB of "
                          "states); beyond it each new one replaces a stored one by reservoir sampling, so the "
                          "stored ones stay a uniform sample of all seen")
     ap.add_argument("--validation-n", type=positive_int, default=100, help="MJX validation episodes (nominal model)")
