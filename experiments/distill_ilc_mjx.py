@@ -318,6 +318,7 @@ def main(argv=None):
     if prev is not None:
         for o_r, u_r in prev["rounds"]:  # round by round, as the uninterrupted run appended them
             append(o_r, u_r)
+        if prev["rounds"]:
             params = prev["params"]
         curve = list(prev["report"]["rounds"][:len(prev["rounds"])])
         prev["rounds"] = None

@@ -5,7 +5,8 @@
 #   EPISODES=8192 BATCH=4096 TL=400 bash experiments/gpu_distill.sh [variant ...]   (default: payload nopayload)
 # TL: no DAgger round starts after TL seconds (the final fit still runs); KILL_S (560) stops a process,
 # whose latest round's clone and distill.json are then packed. NO_WHEELS=1 skips installing
-# .whl/ (a machine that has MuJoCo); ENVKIND=toy tests the script on a CPU.
+# .whl/ (a machine that has MuJoCo); ENVKIND=toy tests the script on a CPU. EXTRA: more arguments for
+# every variant's distill_ilc_mjx.py (e.g. EXTRA="--fit-capacity 2097152").
 # Resumable 10-minute calls: RESUMABLE=1 keeps each variant's run in $WORK (default runs/gpu_distill,
 # inside the working tree, so it stays on a machine between calls) with its resume data; a later call
 # with RESUME=1 and the same settings continues it (ROUNDS is then the total). The packed .tar.gz
@@ -43,7 +44,7 @@ for n in "${NAMES[@]}"; do
   [ "${ENVKIND:-mjx}" = toy ] && V[$n]=""
   XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout "${KILL_S:-560}" python3 experiments/distill_ilc_mjx.py --env "${ENVKIND:-mjx}" \
     --episodes "$EPISODES" --batch "$BATCH" --dagger-rounds "$ROUNDS" --round-bc-steps "$ROUND_STEPS" \
-    --override bc.batch_size=1024 --override bc.steps="$FINAL_STEPS" --time-limit-s "$TL" ${V[$n]} "${RES_ARGS[@]}" --out "$W/$n" >> "$W/$n.log" 2>&1 &
+    --override bc.batch_size=1024 --override bc.steps="$FINAL_STEPS" --time-limit-s "$TL" ${V[$n]} ${EXTRA:-} "${RES_ARGS[@]}" --out "$W/$n" >> "$W/$n.log" 2>&1 &
   PIDS+=($!)
 done
 FAILED=()
