@@ -1,6 +1,6 @@
 """The wheels the GPU scripts install offline (`.whl/`, ignored by git): MuJoCo and MJX for CPython
-3.12 on manylinux x86_64, with MJX's own test models (`mujoco/mjx/test_data/`, 6.5 of the wheel's
-7.4 MB; only MJX's tests read them) left out, so that the tree copied to a GPU machine stays small.
+3.12 on manylinux x86_64, with MJX's own test models (`mujoco/mjx/test_data/`, most of its wheel;
+only MJX's tests read them) left out, so that the tree copied to a GPU machine stays small.
 
     python benchmarks/gpu_wheels.py                 # download into .whl/, then slim the MJX wheel
     python benchmarks/gpu_wheels.py --no-download   # slim the wheels already in .whl/

@@ -24,13 +24,11 @@ change it, `--override env.payload_kg=0,0` never attaches a payload).
 4. The clone (a round's or the final one) with the lowest validation Σ is kept as <out>/best/ckpt,
    rewritten whenever a later clone scores lower; distill.json's "best" says which it is.
 
-The fits draw from at most --fit-capacity transitions, held on the device (default 2^24, 7 GiB of
-states): past it, each new transition replaces a stored one by reservoir sampling, so that the stored
-ones stay a uniform sample of all seen (a round's and the final fit's `fit_transitions` and
-`seen_transitions` in distill.json). On an H100 (80 GB, 8,192 episodes) the fit ran out of memory
-when its buffer grew past 32.7 M transitions, with no cap and with a cap of 2^25: the old and new
-buffers and the fit's copy of one (15 GiB each) did not fit beside the env's programs; the growth
-to 32.7 M (7 + 15 + 15 GiB) did.
+The fits draw from at most --fit-capacity transitions, held on the device: past it, each new
+transition replaces a stored one by reservoir sampling, so that the stored ones stay a uniform
+sample of all seen (a round's and the final fit's `fit_transitions` and `seen_transitions` in
+distill.json). The default keeps the fit's buffers within one GPU beside the env (docs/results.md,
+"MJX distillation on one H100").
 
 <out>/distill.json: the teacher's Σ errors per ILC iteration, the per-round validation curve with the
 wall-clock since start (compile included), the BC losses, provenance. Writes nothing but <out>, and
@@ -292,19 +290,19 @@ def main(argv=None):
     def append(o, u):
         n, cap, m = dev["n"], dev["o"].shape[0], len(o)
         k = min(m, args.fit_capacity - n)  # rows that find a free slot
-        if k > 0:
-            if n + k > cap:
-                new_cap = min(max(2 * cap, n + k), args.fit_capacity)
-                dev["o"] = jnp.zeros((new_cap, o.shape[1]), jnp.float32).at[:n].set(dev["o"][:n])
-                dev["u"] = jnp.zeros((new_cap, u.shape[1]), jnp.float32).at[:n].set(dev["u"][:n])
-            dev["o"] = jax.lax.dynamic_update_slice_in_dim(dev["o"], jnp.asarray(o[:k]), n, axis=0)
-            dev["u"] = jax.lax.dynamic_update_slice_in_dim(dev["u"], jnp.asarray(u[:k]), n, axis=0)
-            dev["n"] = n + k
+        new_cap = min(max(2 * cap, n + k), args.fit_capacity) if n + k > cap else cap
         if k < m:
             rows, slots = de.reservoir_slots(dev["seen"] + k, m - k, args.fit_capacity, bc_cfg.seed)
-            dev["o"] = dev["o"].at[jnp.asarray(slots)].set(jnp.asarray(o[k:][rows]))
-            dev["u"] = dev["u"].at[jnp.asarray(slots)].set(jnp.asarray(u[k:][rows]))
-        dev["seen"] += m
+        for key, x in (("o", o), ("u", u)):
+            buf = dev[key]
+            if new_cap > cap:
+                buf = jnp.zeros((new_cap, x.shape[1]), jnp.float32).at[:n].set(buf[:n])
+            if k > 0:
+                buf = jax.lax.dynamic_update_slice_in_dim(buf, jnp.asarray(x[:k]), n, axis=0)
+            if k < m:
+                buf = buf.at[jnp.asarray(slots)].set(jnp.asarray(x[k:][rows]))
+            dev[key] = buf
+        dev["n"], dev["seen"] = n + k, dev["seen"] + m
 
     append(teacher_o, teacher_u)
 
@@ -312,7 +310,8 @@ def main(argv=None):
         t0 = time.time()
         p, losses = distill.bc_train(params, dev["o"], dev["u"], jnp.int32(dev["n"]), sac_cfg=sac_cfg,
                                      bc_cfg=dataclasses.replace(bc_cfg, steps=steps, seed=seed))
-        return p, np.asarray(losses), dev["n"], time.time() - t0
+        sizes = {"fit_transitions": dev["n"], "seen_transitions": dev["seen"]}
+        return p, np.asarray(losses), sizes, time.time() - t0
 
     params, curve, best = agent.actor_params, [], {}  # best: the lowest-validation clone so far
     if prev is not None:
@@ -367,7 +366,7 @@ def main(argv=None):
         if args.time_limit_s is not None and time.time() - t_call > args.time_limit_s:
             print(f"time limit: {r} of {args.dagger_rounds} DAgger rounds done", flush=True)
             break
-        params, losses, n_fit, bc_s = fit(params, args.round_bc_steps, bc_cfg.seed + r)
+        params, losses, sizes, bc_s = fit(params, args.round_bc_steps, bc_cfg.seed + r)
         v, va = validate(eval_env, params, sac_cfg, args.validation_n, args.seed)
         t_clone = clock()  # when this round's clone and its validation score exist
         o_r, u_r = [], []
@@ -378,7 +377,7 @@ def main(argv=None):
             u_r.append(uu)
         o_r, u_r = np.concatenate(o_r), np.concatenate(u_r)
         append(o_r, u_r)
-        row = {"round": r, "fit_transitions": n_fit, "seen_transitions": dev["seen"] - len(o_r), "bc_wall_s": bc_s, "loss_last_100": float(losses[-100:].mean()),
+        row = {"round": r, **sizes, "bc_wall_s": bc_s, "loss_last_100": float(losses[-100:].mean()),
                "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v,
                "wall_s": t_clone}
         curve.append(row)
@@ -387,16 +386,16 @@ def main(argv=None):
             check_writes()
             pending.append(writer.submit(provenance.write_npz, _round_path(res_dir, r), obs=o_r, u=u_r,
                                          **agent_io.tree_to_npz(params, "clone/")))
-        print(f"DAgger round {r}: clone of {n_fit} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
+        print(f"DAgger round {r}: clone of {sizes['fit_transitions']} transitions, validation Σ {v:.2f} ({base_val / v:.2f}x, "
               f"aborts {va:.2f}); +{len(o_r)} states ({clock():.0f} s)", flush=True)
 
-    params, losses, n_fit, bc_s = fit(agent.actor_params if args.final_init == "fresh" or not curve else params,
+    params, losses, sizes, bc_s = fit(agent.actor_params if args.final_init == "fresh" or not curve else params,
                                       bc_cfg.steps, bc_cfg.seed)
     v, va = validate(eval_env, params, sac_cfg, args.validation_n, args.seed)
-    final = {"fit_transitions": n_fit, "seen_transitions": dev["seen"], "bc_steps": bc_cfg.steps, "bc_wall_s": bc_s,
+    final = {**sizes, "bc_steps": bc_cfg.steps, "bc_wall_s": bc_s,
              "loss_first_100": float(losses[:100].mean()), "loss_last_100": float(losses[-100:].mean()),
              "validation_sum_error": v, "validation_abort_frac": va, "improvement_x": base_val / v, "wall_s": clock()}
-    print(f"final clone: {n_fit} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "
+    print(f"final clone: {sizes['fit_transitions']} transitions, {bc_cfg.steps} steps in {bc_s:.0f} s; validation Σ {v:.2f} "
           f"({base_val / v:.2f}x, aborts {va:.2f}) ({clock():.0f} s)", flush=True)
 
     ckpt = save(params, "final clone", final, score=v)
